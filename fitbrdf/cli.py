@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback, no output
 file); 3 the fit ran but the solver did not report convergence (the result is still written,
-with its status).  A batch (`fit` over several files) carries on past a bad file, writes its
+with its status); 4 (select) no candidate is within the budget.  A batch (`fit` over several files) carries on past a bad file, writes its
 table, and exits 2 if any input was bad, else 3 if any fit did not converge.
 
 Work that runs longer than PROGRESS_DELAY_S shows a progress bar on stderr when stderr is a
@@ -17,7 +17,7 @@ import os
 import sys
 import threading
 
-EXIT_OK, EXIT_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
+EXIT_OK, EXIT_INPUT, EXIT_NOT_CONVERGED, EXIT_OVER_BUDGET = 0, 2, 3, 4
 PROGRESS_DELAY_S = 2.0
 
 EXAMPLES = {
@@ -38,11 +38,15 @@ EXAMPLES = {
                "fitbrdf export gold.json --to gltf --out gold.gltf"],
     "albedo": ["fitbrdf albedo gold.json",
                "fitbrdf albedo gold.binary --fit gold.json --angles 45 --plot albedo.png"],
+    "select": ["fitbrdf select gold.binary --budget 0.02",
+               "fitbrdf select gold.binary --budget 5% --metric l2cos --candidates lambert,ggx+lambert,2ggx+lambert",
+               "fitbrdf select gold.binary --budget 0.02 --scene scene.json --out chosen.json --table ladder.csv"],
 }
 EXIT_CODES = """exit codes:
   0  success
   2  bad input or usage (one line on stderr); in a batch, any bad file
   3  a fit did not converge (its result is still written, with its status)
+  4  select: no candidate is within the budget (the lowest-BIC one is still reported and written)
 """
 
 
@@ -133,18 +137,21 @@ def _cut_angle(text: str) -> float:
     return value
 
 
-def _add_fit_options(p: argparse.ArgumentParser) -> None:
-    """The options of fitbrdf.fit.fit, shared by `fit` and `compare`."""
+def _add_fit_options(p: argparse.ArgumentParser, loss: bool = True) -> None:
+    """The options of fitbrdf.fit.fit, shared by `fit`, `compare` and (without --loss and
+    --cut-angle, which it sets itself) `select`."""
     from .fit import METRICS
     from .fit.solve import SOLVERS
 
-    p.add_argument("--loss", default="log", help=f"metric to minimise: {', '.join(METRICS)} (default log); "
-                   "every metric is reported")
+    if loss:
+        p.add_argument("--loss", default="log", help=f"metric to minimise: {', '.join(METRICS)} (default log); "
+                       "every metric is reported")
     p.add_argument("--solver", default="lm", help=f"{', '.join(SOLVERS)} (default lm, Levenberg-Marquardt)")
     p.add_argument("--preset", default="default", choices=["fast", "default", "exact"],
                    help="fast/default fit a stratified subsample, then polish on all samples; exact fits all")
-    p.add_argument("--cut-angle", type=_cut_angle, metavar="DEG",
-                   help="leave out samples with theta_i or theta_o above DEG (Ngan et al. use 80)")
+    if loss:
+        p.add_argument("--cut-angle", type=_cut_angle, metavar="DEG",
+                       help="leave out samples with theta_i or theta_o above DEG (Ngan et al. use 80)")
     p.add_argument("--weights", metavar="FILE.npy",
                    help="a 1-D array of one factor per sample of the file, applied to the sample measure")
     p.add_argument("--n-starts", type=_positive_int, metavar="N",
@@ -171,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lobes joined by '+', e.g. ggx+lambert, 2ggx+lambert; ggx/separate+lambert gives "
                    "each channel its own shape parameters (fitbrdf models lists them)")
     _add_fit_options(p)
+    p.add_argument("--scene", metavar="SCENE", help="a scene file (.json or .toml, docs/select.md): weight the "
+                   "fit where the scene looks, and report its error under the scene and the uniform measure and "
+                   "the CIEDE2000 of the scene's render against the data; one FILE only")
     p.add_argument("--out", help="write the result of one FILE: .json, or .h5 for the HDF5 result schema")
     p.add_argument("--table", metavar="TABLE", help="write one row per FILE (status, loss, every metric, time, "
                    "each parameter and its standard error): .csv or .h5")
@@ -263,6 +273,32 @@ def _add_result_verbs(sub) -> None:
                    help="mitsuba: .xml; pbrt: .pbrt; gltf: .gltf; any: .json (material, error and notes)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.add_argument("--json", action="store_true", help="print the material, conversion error and notes as JSON")
+
+    from .select import DEFAULT_CANDIDATES, FEATURES
+
+    p = verb("select", "fit candidate models from cheapest to richest, choose the cheapest within an error "
+             "budget, and say which features (anisotropy, a second lobe, Fresnel, retro-reflection) the data need")
+    p.add_argument("file", help="a MERL .binary or fitbrdf .h5 file")
+    p.add_argument("--budget", required=True, metavar="ERROR",
+                   help="the largest error allowed under --metric: a number in the metric's units (what fit "
+                   "reports as loss_value), or N%% of the zero model's error (the data's own size)")
+    p.add_argument("--metric", default="log", help="the metric fitted and budgeted (default log); every metric is "
+                   "reported")
+    p.add_argument("--candidates", metavar="M1,M2,...",
+                   help=f"model specs, fitted in cost order (default {','.join(DEFAULT_CANDIDATES)})")
+    p.add_argument("--scene", metavar="SCENE", help="a scene file (.json or .toml, docs/select.md): fits and errors "
+                   "weighted where the scene looks, the uniform error beside, and the CIEDE2000 of its render")
+    p.add_argument("--features", default="all", metavar="F1,F2,...|all|none",
+                   help=f"features to diagnose: {', '.join(FEATURES)} (default all; their models are fitted "
+                   "when the candidates lack them)")
+    p.add_argument("--stop-early", action="store_true",
+                   help="fit no candidate past the first within the budget (the table then ends there)")
+    _add_fit_options(p, loss=False)
+    p.add_argument("--out", metavar="RESULT", help="the chosen model's fit result (.json, as fit --out writes, "
+                   "for plot, render and export), with the selection under 'selection'")
+    p.add_argument("--table", metavar="TABLE", help="one row per candidate: .csv or .h5")
+    p.add_argument("--force", action="store_true", help="overwrite existing --out or --table files")
+    p.add_argument("--json", action="store_true", help="print the selection as JSON")
 
     p = verb("albedo", "directional albedo against theta_o and the bi-hemispherical albedo of a fit or of "
              "data, or both side by side")
@@ -407,6 +443,8 @@ def _cmd_fit(args) -> int:
     paths, unmatched = _expand_inputs(args.files)
     parse_spec(args.model)
     options = _fit_options(args)
+    if args.scene and (len(paths) + len(unmatched) != 1 or args.table):
+        raise FitbrdfError("--scene weights the fit of one FILE; for several files run fit once per file")
     if len(paths) + len(unmatched) == 1 and not args.table:
         if unmatched:
             raise FitbrdfError(f"{unmatched[0]}: no file matches")
@@ -419,21 +457,70 @@ def _fit_one(args, path: str, options: dict) -> int:
     from .io import read_samples, write_result_hdf5
 
     if args.out:
-        _refuse_overwrite(args.out, [path] + ([args.weights] if args.weights else []), args.force)
+        _refuse_overwrite(args.out, [path] + [p for p in (args.weights, args.scene) if p], args.force)
+    scene = _load_scene(args.scene) if args.scene else None
     samples = read_samples(path)
+    if scene is not None:
+        from .scene import scene_weights
+
+        weights = scene_weights(scene, samples)
+        user_weights = options["weights"]
+        _check_weights(user_weights, samples, args.weights)
+        options = {**options, "weights": weights.weights if user_weights is None else weights.weights * user_weights}
     with _Progress(None, f"fitting {os.path.basename(path)}"):
         result = fit(samples, args.model, **options)
     payload = result.to_dict()
+    if scene is not None:
+        from .select import scene_fit_report
+
+        payload["scene"] = scene_fit_report(result, samples, scene, weights, _data_render(path, samples),
+                                            weights=user_weights)
     if args.out:
         if args.out.endswith((".h5", ".hdf5")):
             write_result_hdf5(args.out, payload)
         else:
             _write_json(args.out, payload)
     print(json.dumps(payload, indent=2) if args.json else result.summary())
+    if scene is not None and not args.json:
+        _print_scene_report(payload["scene"])
     if not result.converged:
         print(f"fitbrdf: warning: the solver stopped with status {result.status}", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_OK
+
+
+def _load_scene(path: str):
+    from .scene import load_scene
+
+    return load_scene(path)
+
+
+def _check_weights(weights, samples, path) -> None:
+    from .errors import InputFileError
+
+    if weights is not None and weights.shape != (samples.n,):
+        raise InputFileError(path, f"has {weights.shape[0]} weights, the data {samples.n} samples")
+
+
+def _data_render(path: str, samples):
+    """What renders the data: a MERL file bin by bin (as `render --data`), else the nearest sample."""
+    from .io import read_merl
+    from .scene import nearest_sample_lookup
+
+    return read_merl(path) if samples.attrs.get("format") == "merl" else nearest_sample_lookup(samples)
+
+
+def _print_scene_report(report: dict) -> None:
+    from .tables import format_value, text_table
+
+    print(f"scene    {report['source']} ({report['kind']}): {100 * report['covered']:.1f}% of its light on data "
+          f"within the kernel ({report['kernel_deg']:g} deg), floor {report['floor']:g}")
+    print(text_table(["metric", "scene", "uniform"],
+                     [[m, format_value(report["metrics_scene"][m]), format_value(report["metrics_uniform"][m])]
+                      for m in report["metrics_scene"]]))
+    de = report["delta_e_2000"]
+    print(f"CIEDE2000 of the scene, data against fit: mean {de['mean']:.3g}, p95 {de['p95']:.3g}, "
+          f"max {de['max']:.3g} ({de['pixels']} pixels)")
 
 
 def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> int:
@@ -926,9 +1013,123 @@ def _cmd_albedo(args) -> int:
     return EXIT_OK
 
 
+def _cmd_select(args) -> int:
+    from .errors import FitbrdfError
+    from .fit import get_metric
+    from .fit.solve import get_solver
+    from .io import read_samples
+    from .models import parse_spec
+    from .select import DEFAULT_CANDIDATES, FEATURES, Budget, select
+    from .tables import check_path, write_table
+
+    budget = Budget.parse(args.budget)
+    get_metric(args.metric)
+    get_solver(args.solver)
+    specs = [s.strip() for s in args.candidates.split(",") if s.strip()] if args.candidates else \
+        list(DEFAULT_CANDIDATES)
+    if not specs:
+        raise FitbrdfError("--candidates needs at least one model spec, e.g. lambert,ggx+lambert")
+    for spec in specs:
+        parse_spec(spec)
+    features = {"all": True, "none": False}.get(args.features.strip().lower())
+    if features is None:
+        features = [f.strip() for f in args.features.split(",") if f.strip()]
+        unknown = [f for f in features if f not in FEATURES]
+        if unknown:
+            raise FitbrdfError(f"--features: unknown feature {unknown[0]!r}; features: {', '.join(FEATURES)}, "
+                               "all, none")
+    if args.out and os.path.splitext(args.out)[1].lower() != ".json":
+        raise FitbrdfError(f"{args.out}: the selection is written as .json")
+    if args.table:
+        check_path(args.table)
+    _check_outputs([args.out, args.table], [args.file, args.weights, args.scene], args.force)
+    scene = _load_scene(args.scene) if args.scene else None
+    user_weights = _load_weights(args.weights) if args.weights else None
+    samples = read_samples(args.file)
+    _check_weights(user_weights, samples, args.weights)
+    options = {"preset": args.preset, "solver": args.solver, "max_steps": args.max_steps, "seed": args.seed,
+               "n_starts": args.n_starts, "energy": args.energy}
+    with _Progress(None, f"selecting for {os.path.basename(args.file)}") as progress:
+        selection = select(samples, budget, args.metric, specs, scene=scene, stop_early=args.stop_early,
+                           diagnose=features, data_brdf=_data_render(args.file, samples), weights=user_weights,
+                           progress=lambda spec: progress.describe(f"fitting {spec}"), **options)
+    report = {"file": args.file, **selection.to_dict()}
+    if args.table:
+        write_table(args.table, [_selection_row(args.file, row) for row in report["candidates"]])
+    if args.out and selection.chosen is not None:
+        _write_json(args.out, {**selection.chosen.result.to_dict(), "selection": report})
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        _print_selection(args, report)
+    chosen = selection.chosen
+    if chosen is not None and not chosen.result.converged:
+        print(f"fitbrdf: warning: the chosen fit stopped with status {chosen.result.status}", file=sys.stderr)
+    if not selection.within_budget:
+        print(f"fitbrdf: {report['notes'][-1]}", file=sys.stderr)
+        return EXIT_OVER_BUDGET
+    return EXIT_OK if chosen.result.converged else EXIT_NOT_CONVERGED
+
+
+def _selection_row(file: str, row: dict) -> dict:
+    """A flat table row of one candidate (fitbrdf.tables)."""
+    flat = {"file": file, "model": row["model"], "role": row["role"], "n_params": row["n_params"],
+            "time_per_sample_s": row["time_per_sample_s"], "status": row["status"],
+            "within_budget": row["within_budget"], "bic": row["bic"], "aic": row["aic"],
+            "fit_time_s": row["fit_time_s"]}
+    flat.update({f"metrics.{k}": v for k, v in row["errors"].items()})
+    flat.update({f"uniform.{k}": v for k, v in row["uniform_errors"].items()})
+    return flat
+
+
+def _print_selection(args, report: dict) -> None:
+    from .tables import format_value, text_table
+
+    metric, scene = report["metric"], report["scene"]
+    rows = []
+    for c in report["candidates"]:
+        if not c["fitted"]:
+            rows.append([c["model"], str(c["n_params"]), f"{1e9 * c['time_per_sample_s']:.3g}", "not fitted"]
+                        + [""] * (4 if scene else 3))
+            continue
+        row = [c["model"] + (" (diagnosis)" if c["role"] == "diagnosis" else ""), str(c["n_params"]),
+               f"{1e9 * c['time_per_sample_s']:.3g}", c["status"], format_value(c["error"])]
+        if scene:
+            row.append(format_value(c["uniform_errors"][metric]))
+        row += [f"{c['bic']:.6g}" if c["bic"] is not None else "", "yes" if c["within_budget"] else "no"]
+        rows.append(row)
+    print(f"{args.file}: {metric} error budget {report['budget']:.4g} ({report['budget_given']}); "
+          "candidates in cost order")
+    print(text_table(["model", "params", "eval (ns/sample)", "status", f"{metric} " + ("scene" if scene else "error")]
+                     + (["uniform"] if scene else []) + ["BIC", "within"], rows))
+    if report["chosen"]:
+        print(f"chosen: {report['chosen']}" + ("" if report["within_budget"] else " (outside the budget)"))
+    for note in report["notes"]:
+        print(f"note: {note}")
+    for name, feature in report["features"].items():
+        if feature["needed"] is None:
+            print(f"feature {name}: {feature['reason']}")
+        else:
+            print(f"feature {name}: {'needed' if feature['needed'] else 'not needed'} "
+                  f"({feature['without']} {feature['error_without']:.4g} -> {feature['with']} "
+                  f"{feature['error_with']:.4g}, {100 * feature['relative_gain']:.1f}% lower, "
+                  f"delta BIC {feature['delta_bic']:.4g})")
+    if scene:
+        print(f"scene: {scene['source']} ({scene['kind']}): {100 * scene['covered']:.1f}% of its light on data "
+              f"within the kernel ({scene['kernel_deg']:g} deg), floor {scene['floor']:g}")
+    de = report["perceptual"]
+    if de:
+        print(f"CIEDE2000 of the {'scene' if scene else 'default render'}, data against {report['chosen']}: "
+              f"mean {de['mean']:.3g}, p95 {de['p95']:.3g}, max {de['max']:.3g}")
+    for path in (args.table, args.out if report["chosen"] else None):
+        if path:
+            print(f"wrote {path}")
+
+
 COMMANDS = {"fit": _cmd_fit, "synth": _cmd_synth, "info": _cmd_info, "models": _cmd_models,
             "compare": _cmd_compare, "plot": _cmd_plot, "render": _cmd_render, "export": _cmd_export,
-            "albedo": _cmd_albedo}
+            "albedo": _cmd_albedo, "select": _cmd_select}
+
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
@@ -47,8 +48,9 @@ from .fit.solve import stratified_subset
 from .geometry import local_geometry
 from .io.samples import Samples
 from .models import canonical_spec, make_model
-from .render import delta_e_2000
-from .scene import Scene, SceneWeights, data_symmetry, nearest_sample_lookup, parse_scene, scene_weights
+
+if TYPE_CHECKING:
+    from .scene import Scene, SceneWeights
 
 DEFAULT_CANDIDATES = ("lambert", "blinn-phong+lambert", "ggx+lambert", "ggx-aniso+lambert", "2ggx+lambert",
                       "disney")
@@ -101,6 +103,7 @@ class Candidate:
     bic: float = math.nan
     aic: float = math.nan
     within_budget: bool = False
+    role: str = "candidate"  # or "diagnosis": fitted only to test a feature, never chosen
 
     @property
     def fitted(self) -> bool:
@@ -108,7 +111,7 @@ class Candidate:
 
     def row(self, metric: str) -> dict:
         r = self.result
-        return {"model": self.spec, "n_params": self.n_params, "time_per_sample_s": self.time_per_sample_s,
+        return {"model": self.spec, "role": self.role, "n_params": self.n_params, "time_per_sample_s": self.time_per_sample_s,
                 "fitted": self.fitted, "status": r.status if r else "not fitted",
                 "error": self.errors.get(metric), "errors": self.errors, "uniform_errors": self.uniform,
                 "bic": None if math.isnan(self.bic) else self.bic, "aic": None if math.isnan(self.aic) else self.aic,
@@ -242,6 +245,10 @@ def select(samples: Samples, budget, metric: str = "log", candidates=None, *, sc
     weights: per-sample factors (N,) multiplied into the scene's; progress: called with each
     spec before it is fitted; fit_options go to fitbrdf.fit.fit.
     """
+    # render.py and scene.py (colour-science) load only when a selection runs: the CLI's
+    # parser imports this module for its defaults.
+    from .scene import data_symmetry, nearest_sample_lookup, parse_scene, scene_weights
+
     metric_name = get_metric(metric).name
     budget = budget if isinstance(budget, Budget) else Budget.parse(budget)
     specs = list(dict.fromkeys(canonical_spec(s) for s in (candidates or DEFAULT_CANDIDATES)))
@@ -255,7 +262,7 @@ def select(samples: Samples, budget, metric: str = "log", candidates=None, *, sc
     factor = np.ones(samples.n) if weights is None else np.asarray(weights, dtype=float)
     if factor.shape != (samples.n,) or not np.all(np.isfinite(factor)) or np.any(factor < 0):
         raise FitbrdfError(f"{samples.source or 'samples'}: weights must be ({samples.n},), finite and >= 0")
-    sw: SceneWeights | None = scene_weights(scene, samples) if scene is not None else None
+    sw = scene_weights(scene, samples) if scene is not None else None
     if sw is not None:
         factor = factor * sw.weights
     keep = samples.valid & (samples.weight * factor > 0)
@@ -305,7 +312,7 @@ def select(samples: Samples, budget, metric: str = "log", candidates=None, *, sc
             if c.spec == spec and c.fitted:
                 return c
         if spec not in extra:
-            extra[spec] = _order_by_cost([spec], data)[0]
+            extra[spec] = dataclasses.replace(_order_by_cost([spec], data)[0], role="diagnosis")
             run(extra[spec])
         return extra[spec]
 
@@ -350,6 +357,8 @@ def _fresnel(base: Candidate, data: Samples, measure, metric_name, n_eff, budget
 
 def perceptual_error(scene: Scene, model, data_brdf) -> dict:
     """CIEDE2000 between the scene rendered with the data and with `model` (render.py)."""
+    from .render import delta_e_2000
+
     data_render = scene.render(data_brdf)
     model_render = scene.render(model)
     return {**delta_e_2000(data_render, model_render, exposure=scene.exposure), "exposure": scene.exposure,
@@ -360,6 +369,8 @@ def scene_fit_report(result: FitResult, samples: Samples, scene: Scene, sw: Scen
                      weights=None) -> dict:
     """What `fit --scene` adds to a result: every metric under the scene's weights and under
     the data's measure alone, side by side, and the perceptual error of the scene's render."""
+    from .scene import nearest_sample_lookup
+
     factor = sw.weights if weights is None else sw.weights * np.asarray(weights, dtype=float)
     keep = samples.valid & (samples.weight * factor > 0)
     data = samples.select(keep)
