@@ -55,7 +55,9 @@ def _cosine_transform(f, cos_i):
 def _cube_root_transform(f, cos_i):
     x = jnp.maximum(f * cos_i[..., None], 0.0)
     above = x > _CBRT_KNEE
-    root = jnp.cbrt(jnp.where(above, x, _CBRT_KNEE))
+    # exp(log(x) / 3) rather than cbrt: a third of the time on the CPU (XLA's cbrt is scalar),
+    # equal to a few ulp.
+    root = jnp.exp(jnp.log(jnp.where(above, x, _CBRT_KNEE)) / 3.0)
     return jnp.where(above, root, x * _CBRT_KNEE ** (-2.0 / 3.0))
 
 

@@ -64,12 +64,15 @@ def _bucket(n: int) -> int:
     return -(-n // step) * step
 
 
+# By message, which reads the result's index without the eager comparisons (30 ms each) of ==.
+_STATUS_BY_MESSAGE = {}
+for _name in reversed(_STATUS_NAMES):
+    if hasattr(optx.RESULTS, _name):
+        _STATUS_BY_MESSAGE[optx.RESULTS[getattr(optx.RESULTS, _name)]] = _name
+
+
 def _status_name(result) -> str:
-    for name in _STATUS_NAMES:
-        item = getattr(optx.RESULTS, name, None)
-        if item is not None and bool(result == item):
-            return name
-    return "failed"
+    return _STATUS_BY_MESSAGE.get(optx.RESULTS[result], "failed")
 
 
 def get_solver(name: str) -> str:
@@ -85,11 +88,12 @@ class _Problem(eqx.Module):
     """Device arrays of one fit stage, padded to a bucketed size."""
 
     geometry: LocalGeometry
-    prepared: dict  # metric name -> the metric's prepared data
+    value: jnp.ndarray  # (N, C) the data
+    prepared: dict  # the minimised metric's name -> its prepared data (the others are prepared when used)
     scale: jnp.ndarray  # residual scale per sample, 0 on padding
 
 
-def _problem(samples: Samples, dtype) -> _Problem:
+def _problem(samples: Samples, dtype, metric_name: str) -> _Problem:
     n = samples.n
     pad = _bucket(n) - n
 
@@ -98,22 +102,26 @@ def _problem(samples: Samples, dtype) -> _Problem:
 
     weight = np.concatenate([samples.weight, np.zeros(pad)])
     arrays = [jnp.asarray(a, dtype) for a in (padded(samples.wi), padded(samples.wo), padded(samples.value), weight)]
-    return _build_problem(*arrays)
+    return _build_problem(*arrays, metric_name)
 
 
-@jax.jit
-def _build_problem(wi, wo, value, weight) -> _Problem:
-    # One compiled pass over the samples: eager, the geometry and every metric's prepared
-    # data of a MERL file took a second.
+@functools.partial(jax.jit, static_argnums=4)
+def _build_problem(wi, wo, value, weight, metric_name: str) -> _Problem:
+    # One compiled pass over the samples (eager, the geometry of a MERL file took a second).
+    # Only the minimised metric's data are kept: preparing all four wrote 200 MB more per
+    # MERL file, which took longer than preparing the other three in the one pass that uses them.
     geometry = local_geometry(wi, wo)
-    prepared = {name: m.prepare(value, geometry.cos_i) for name, m in METRICS.items()}
-    return _Problem(geometry, prepared, residual_scale(weight, value.shape[1]))
+    prepared = {metric_name: METRICS[metric_name].prepare(value, geometry.cos_i)}
+    return _Problem(geometry, value, prepared, residual_scale(weight, value.shape[1]))
 
 
 def _scaled_difference(f, problem: _Problem, metric_name: str):
     """The metric's per-sample differences, scaled so that their sum of squares is error^2."""
-    diff = METRICS[metric_name].difference(f, problem.prepared[metric_name], problem.geometry.cos_i)
-    return problem.scale[:, None] * diff
+    metric = METRICS[metric_name]
+    prepared = problem.prepared.get(metric_name)
+    if prepared is None:
+        prepared = metric.prepare(problem.value, problem.geometry.cos_i)
+    return problem.scale[:, None] * metric.difference(f, prepared, problem.geometry.cos_i)
 
 
 def _make_solver(name: str, rtol: float, atol: float):
@@ -203,27 +211,76 @@ def _compiled_report(layout: Layout, metric_name: str):
     return report
 
 
-def _gauss_newton_polish(report, losses, u, problem, loss_name: str, rtol: float, atol: float):
-    """Gauss-Newton steps on every sample from the subset stage's optimum, each taken only if
-    it lowers the loss, until the predicted decrease is below rtol of the loss.
+@functools.lru_cache(maxsize=64)
+def _compiled_full_pass(layout: Layout, metric_name: str):
+    """One pass over every sample: the error under every metric and the gradient J^T r of the
+    minimised one, by reverse mode (about three model evaluations, where the Jacobian of the
+    report costs a forward pass per parameter)."""
 
-    A subset optimum is within sampling error of the full one, so one or two steps finish the
-    job; each costs one Jacobian, the one the standard errors need anyway, where a solver's
-    own first step costs several.  atol bounds the loss (an RMS) below which nothing is left
-    to gain.  Returns (u, stats at u, steps, status)."""
-    stats = report(u, problem)
-    for step in range(1, POLISH_MAX_STEPS + 1):
-        sum_sq = float(stats["errors"][loss_name]) ** 2
-        gradient = np.asarray(stats["gradient"])
-        delta = -np.linalg.pinv(np.asarray(stats["normal"]), rcond=1e-12, hermitian=True) @ gradient
-        if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
-            return u, stats, step - 1, "successful"
-        trial = u + jnp.asarray(delta, u.dtype)
-        if not float(losses(trial[None], problem)[0]) < sum_sq:
-            return u, stats, step - 1, "successful"
-        u = trial
-        stats = report(u, problem)
-    return u, stats, POLISH_MAX_STEPS, "nonlinear_max_steps_reached"
+    @jax.jit
+    def full_pass(u, problem):
+        f, f_vjp = jax.vjp(lambda v: layout.to_model(v).eval(problem.geometry), u)
+        errors = {name: jnp.sqrt(jnp.sum(_scaled_difference(f, problem, name) ** 2)) for name in METRICS}
+        r, r_vjp = jax.vjp(lambda g: _scaled_difference(g, problem, metric_name), f)
+        (gradient,) = f_vjp(r_vjp(r)[0])
+        return {"errors": errors, "gradient": gradient}
+
+    return full_pass
+
+
+class _SubsetCurvature:
+    """Statistics of a full sample set whose curvature comes from its stratified subset.
+
+    J^T J is an integral over the sample measure, and the subset's weighted sum estimates it
+    to sampling error (65,536 strata: a fraction of a percent), at a sixteenth of the cost of
+    the Jacobian of a MERL file.  The errors and the gradient are always the full set's.
+    J^T diag(r^2) J carries the measure squared: a subset weight stands for a whole block, so
+    the subset's is rescaled by sum(w^2) over all samples / sum(W^2) over the subset's.
+    """
+
+    def __init__(self, report, full_pass, full_problem, subset_problem, full_weight, subset_weight):
+        self.report, self.full_pass = report, full_pass
+        self.full_problem, self.subset_problem = full_problem, subset_problem
+        self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
+        self._curvature_at = None
+
+    def _curvature(self, u):
+        if self._curvature_at is None or not bool(jnp.all(self._curvature_at[0] == u)):
+            self._curvature_at = (u, self.report(u, self.subset_problem))
+        return self._curvature_at[1]
+
+    def stats(self, u, full=None):
+        curvature = self._curvature(u)
+        full = full if full is not None else self.full_pass(u, self.full_problem)
+        return {"errors": full["errors"], "gradient": full["gradient"], "normal": curvature["normal"],
+                "meat": self.meat_factor * curvature["meat"], "derivative": curvature["derivative"]}
+
+    def polish(self, u, loss_name: str, rtol: float, atol: float):
+        """Gauss-Newton steps on every sample from the subset stage's optimum, with the subset's
+        J^T J and the full gradient, each taken only if it lowers the full loss, until the
+        predicted decrease is below rtol of the loss.
+
+        The subset optimum is within sampling error of the full one and the curvatures agree to
+        sampling error, so one step finishes the job and a second pass confirms it.  atol bounds
+        the loss (an RMS) below which nothing is left to gain.  Returns (u, stats, steps, status)."""
+        inverse = np.linalg.pinv(np.asarray(self._curvature(u)["normal"]), rcond=1e-12,
+                                 hermitian=True)
+        full = self.full_pass(u, self.full_problem)
+        status, steps = "nonlinear_max_steps_reached", POLISH_MAX_STEPS
+        for step in range(POLISH_MAX_STEPS):
+            sum_sq = float(full["errors"][loss_name]) ** 2
+            gradient = np.asarray(full["gradient"])
+            delta = -inverse @ gradient
+            if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
+                status, steps = "successful", step
+                break
+            trial = u + jnp.asarray(delta, u.dtype)
+            trial_full = self.full_pass(trial, self.full_problem)
+            if not float(trial_full["errors"][loss_name]) ** 2 < sum_sq:
+                status, steps = "successful", step
+                break
+            u, full = trial, trial_full
+        return u, self.stats(u, full), steps, status
 
 
 def stratified_subset(samples: Samples, size: int, seed: int = 0) -> Samples:
@@ -254,11 +311,12 @@ def _prepare_data(samples: Samples, weights, cut_angle) -> Samples:
         if not np.all(np.isfinite(weights)) or np.any(weights < 0):
             raise DataError(f"{samples.source or 'samples'}: weights must be finite and >= 0")
         samples = samples.with_weight(samples.weight * weights)
-    data = samples.only_valid()
+    # One selection: each copies every array of a MERL file (90 MB).
+    keep = samples.valid & (samples.weight > 0)
     if cut_angle is not None:
         cos_cut = np.cos(np.radians(float(cut_angle)))
-        data = data.select((data.wi[:, 2] >= cos_cut) & (data.wo[:, 2] >= cos_cut))
-    data = data.select(data.weight > 0)
+        keep &= (samples.wi[:, 2] >= cos_cut) & (samples.wo[:, 2] >= cos_cut)
+    data = samples.select(keep)
     if data.n == 0:
         raise FitbrdfError(f"{samples.source or 'samples'}: no valid sample with positive weight")
     return data
@@ -326,11 +384,13 @@ def fit(
 
     stages, u, stats = [], None, None
     report = _compiled_report(layout, metric.name)
+    final_stats = report  # (u, problem of every sample) -> statistics at u
+    problems = {}
     for index, (name, stage) in enumerate(stage_data):
         compiled = _compiled(layout, metric.name, solver,
                              *_stage_tolerances(name, index == len(stage_data) - 1, max_steps, rtol, atol))
         t_stage = time.perf_counter()
-        problem = _problem(stage, dtype)
+        problem = problems[name] = _problem(stage, dtype, metric.name)
         record = {"stage": name, "samples": stage.n}
         if u is None:
             starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
@@ -342,10 +402,14 @@ def fit(
             u, status = _finite_or(us[best], chosen[0], _status_name(jax.tree.map(lambda x: x[best], results)))
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
-        elif name == "polish" and "subset" in dict(stage_data):
-            u, stats, steps, status = _gauss_newton_polish(report, compiled["losses"], u, problem, metric.name,
-                                                           max(rtol, POLISH_RTOL), max(atol, POLISH_ATOL))
-            record.update(iterations=steps, loss_value=float(stats["errors"][metric.name]), solver="gauss-newton")
+        elif name == "polish" and "subset" in problems:
+            subset = dict(stage_data)["subset"]
+            curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
+                                         problems["subset"], stage.weight, subset.weight)
+            final_stats = lambda u_at, _problem_at: curvature.stats(u_at)  # noqa: E731
+            u, stats, steps, status = curvature.polish(u, metric.name, max(rtol, POLISH_RTOL), max(atol, POLISH_ATOL))
+            record.update(iterations=steps, loss_value=float(stats["errors"][metric.name]), solver="gauss-newton",
+                          curvature_samples=subset.n)
         else:
             u_new, result, steps, loss_value = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
@@ -370,7 +434,7 @@ def fit(
         t_energy = time.perf_counter()
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
                              max(atol, EARLY_ATOL), energy=True)
-        u_new, result, steps, _ = compiled["solve"](u, _problem(reduced_data, dtype))
+        u_new, result, steps, _ = compiled["solve"](u, _problem(reduced_data, dtype, metric.name))
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
@@ -389,7 +453,7 @@ def fit(
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
     # The last stage always holds every sample.
-    stats = stats or report(u, problem)
+    stats = stats or final_stats(u, problem)
     if stages[-1]["loss_value"] is None:
         stages[-1]["loss_value"] = float(stats["errors"][metric.name])
     errors = {k: float(v) for k, v in stats["errors"].items()}
@@ -400,6 +464,9 @@ def fit(
                                  derivative)
     at_bound = np.abs(derivative) < 1e-6 * np.maximum(np.abs(derivative).max(), 1e-300)
     spread = uncertainty.summarise(cov, layout.names(), layout, at_bound)
+    if final_stats is not report and cov is not None:
+        spread["method"] += (f"; J^T J and J^T diag(r^2) J from the {subset.n}-sample stratified subset, "
+                             "as estimates of every sample's")
     lobe_report = _lobe_report(fitted, reduced_data, metric.name)
     timings["report"] = time.perf_counter() - t_report
     return FitResult(

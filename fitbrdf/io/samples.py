@@ -72,7 +72,7 @@ class Samples:
         for label, v in (("wi", self.wi), ("wo", self.wo)):
             if not np.all(np.isfinite(v)):
                 raise FitbrdfError(f"{name}: {label} holds non-finite values")
-            worst = np.max(np.abs(np.linalg.norm(v, axis=1) - 1.0), initial=0.0)
+            worst = np.max(np.abs(np.sqrt(np.einsum("ij,ij->i", v, v)) - 1.0), initial=0.0)
             if worst > UNIT_TOLERANCE:
                 raise FitbrdfError(f"{name}: {label} are not unit vectors (|norm - 1| up to {worst:.3g})")
         if not np.all(np.isfinite(self.weight)) or np.any(self.weight < 0):
@@ -84,7 +84,11 @@ class Samples:
             raise FitbrdfError(f"{name}: no valid sample")
 
     def select(self, index) -> "Samples":
-        """A subset (boolean mask or integer index) with the same metadata."""
+        """A subset (boolean mask or integer index) with the same metadata; the samples
+        themselves, uncopied, for a mask that keeps every sample."""
+        index = np.asarray(index)
+        if index.dtype == np.bool_ and index.shape == (self.n,) and index.all():
+            return self
         return dataclasses.replace(
             self,
             wi=self.wi[index], wo=self.wo[index], value=self.value[index],
