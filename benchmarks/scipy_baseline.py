@@ -1,19 +1,23 @@
 """fitbrdf against the fit users write by hand: scipy.optimize.least_squares, same data, model
 and metric, timed in the same run.
 
-    python benchmarks/scipy_baseline.py [--material plastic] [--model ggx+lambert] [--grid full|N_H,N_D,N_PHI]
+    python benchmarks/scipy_baseline.py [--material plastic | --real nielsen/paintedmetal]
+                                        [--model ggx+lambert] [--grid full|N_H,N_D,N_PHI]
 
 The baseline is MINPACK Levenberg-Marquardt (method='lm') with its finite-difference
 Jacobian, from the same generic start, on the same unconstrained parameters, minimising the
 same residuals (the log metric under the sample measure).  Its residual function is fitbrdf's
 model compiled with jax.jit, which is faster than the numpy a hand-written fit would use, so
 the ratio is, if anything, in scipy's favour.  fitbrdf is timed warm (best of --repeats after
-one fit that compiles), the baseline once.
+one fit that compiles), the baseline once.  --real fits a measured material of
+../shared/realdata written as a full MERL-format file (synthetic data without noise has a
+loss of zero at the truth, which says little about "equal or better loss").
 """
 import argparse
 import os
 import platform
 import sys
+import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -22,6 +26,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--material", default="plastic")
+    parser.add_argument("--real", help="a material of ../shared/realdata, e.g. nielsen/paintedmetal (full grid)")
     parser.add_argument("--model", default="ggx+lambert")
     parser.add_argument("--grid", default="full", help="'full' (a MERL file) or N_H,N_D,N_PHI")
     parser.add_argument("--repeats", type=int, default=3)
@@ -43,11 +48,22 @@ def main():
     from fitbrdf.io import MerlTable
     from fitbrdf.synthetic import load_manifest, material_model, synthesize
 
-    truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
-    if args.grid == "full":
+    if args.real:
+        sys.path.insert(0, os.path.join(os.path.dirname(ROOT), "shared", "realdata"))
+        import nbrdf
+        from fitbrdf import read_samples
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "real.binary")
+            nbrdf.write_merl(nbrdf.load(os.path.join(os.path.dirname(ROOT), "shared", "realdata", args.real + ".h5")),
+                             path)
+            samples = read_samples(path).only_valid()
+    elif args.grid == "full":
+        truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
         table = MerlTable.from_function(lambda wi, wo: np.asarray(truth_model(wi, wo)))
         samples = table.to_samples().only_valid()
     else:
+        truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
         samples = synthesize(truth_model, tuple(int(v) for v in args.grid.split(",")))
 
     fit(samples, args.model)
@@ -57,6 +73,7 @@ def main():
         result = fit(samples, args.model)
         times.append(time.perf_counter() - t0)
     ours = min(times)
+    exact = fit(samples, args.model, preset="exact")
 
     start = make_model(args.model, n_channels=samples.n_channels)
     layout = Layout.of(start)
@@ -79,13 +96,15 @@ def main():
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
           f"jax {jax.__version__}, scipy {scipy.__version__}")
-    print(f"data: {args.material}, {samples.n} samples x {samples.n_channels} channels, model {args.model}, log metric")
+    print(f"data: {args.real or args.material}, {samples.n} samples x {samples.n_channels} channels, model {args.model}, log metric")
     print(f"fitbrdf (warm, best of {args.repeats}): {ours:.3f} s, log error {result.loss_value:.3e}, "
           f"status {result.status}")
     print(f"scipy least_squares lm (finite differences): {theirs:.2f} s, log error {their_loss:.3e}, "
           f"{baseline.nfev} evaluations, status {baseline.status}")
+    print(f"fitbrdf exact preset: log error {exact.loss_value:.10g} (default / exact - 1 = "
+          f"{result.loss_value / exact.loss_value - 1:.2e})")
     print(f"ratio: fitbrdf is {theirs / ours:.1f}x faster, loss ratio (scipy / fitbrdf) "
-          f"{their_loss / max(result.loss_value, 1e-300):.3g}")
+          f"{their_loss / max(result.loss_value, 1e-300):.6g}")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,9 @@ which only the diffuse and specular colours are seen).  Those are listed in the 
 message, not hidden.  Where such a direction exists the null set is curved, and following it
 moves the other parameters a little too (Disney's sheen by 3%), so they are held to 5%.
 
+With 2% multiplicative noise the identifiable parameters must land within three of their
+reported standard errors (the sandwich estimate of fitbrdf.fit.uncertainty).
+
 Anisotropic lobes are sampled with each pair of the (isotropic) half/difference grid rotated
 about the normal by its own angle: the grid's pairs all have phi_h = 0, where an anisotropic
 lobe shows only one of its widths.
@@ -38,6 +41,7 @@ NULL_EIGENVALUE = 1e-9
 NULL_COMPONENT = 0.01
 FD_STEP = 1e-5
 TOLERANCE, TOLERANCE_DEGENERATE = 1e-3, 0.05
+NOISE = 0.02
 
 
 def truth_params(name: str) -> dict:
@@ -95,12 +99,21 @@ def rotated_about_normal(samples):
     return dataclasses.replace(samples, wi=rotate(samples.wi), wo=rotate(samples.wo))
 
 
-def check_recovery(name):
+def truth_samples(name, noise=0.0, seed=0):
     truth = make_model(name, truth_params(name))
     samples = synthesize(truth, GRID, source=f"{name}-truth")
     if not truth.isotropic:
         samples = rotated_about_normal(samples)
         samples = samples.with_values(np.asarray(truth(samples.wi, samples.wo)))
+    if noise:
+        rng = np.random.default_rng(seed)
+        samples = samples.with_values(np.maximum(samples.value * (1.0 + noise * rng.standard_normal(samples.value.shape)),
+                                                 0.0))
+    return truth, samples
+
+
+def check_recovery(name):
+    truth, samples = truth_samples(name)
     # Some truths break energy conservation (Cook-Torrance's pi form, SGD's scale): recovery
     # is asked of the unconstrained fit; tests/test_fit.py tests the constraint.
     result = fit(samples, name, "log", preset="exact", energy=False)
@@ -114,7 +127,30 @@ def check_recovery(name):
     assert max(errors.values(), default=0.0) < tolerance, (errors, hidden)
 
 
+def noisy_z_scores(name, noise=NOISE, seed=1) -> tuple[dict, bool]:
+    """(fit - truth) / standard error of every identifiable parameter, fitted to data with
+    multiplicative Gaussian noise; and whether the model has a null direction."""
+    truth, samples = truth_samples(name, noise, seed)
+    result = fit(samples, name, "log", preset="exact", energy=False)
+    assert result.converged, result.stages
+    hidden, degenerate = unidentifiable(truth, samples)
+    fitted, errors = result.params(), result.uncertainty["standard_errors"]
+    return {k: (np.asarray(fitted[k]) - np.asarray(v)) / np.asarray(errors[k])
+            for k, v in truth.params().items() if k not in hidden}, degenerate
+
+
+def check_noisy_recovery(name):
+    z, _ = noisy_z_scores(name)
+    worst = {k: float(np.max(np.abs(v))) for k, v in z.items()}
+    assert max(worst.values(), default=0.0) <= 3.0, worst
+
+
 @pytest.mark.parametrize("name", REPRESENTATIVE)
 def test_fit_recovers_representative_lobes_from_their_generic_start(name):
     check_recovery(name)
+
+
+@pytest.mark.parametrize("name", REPRESENTATIVE)
+def test_noisy_fit_of_representative_lobes_is_within_three_standard_errors(name):
+    check_noisy_recovery(name)
 

@@ -1,7 +1,7 @@
 """Fitting a model to samples: optimistix solvers on unconstrained parameters, in stages.
 
 1. scout: starts read from the data (fitbrdf.fit.init) are ranked by loss on a stratified
-   subsample of SCOUT_SIZE samples, and the best few are solved together (one vmapped solve);
+   subsample of SCOUT_SIZE samples, and the best few are solved one after another;
    the best result goes on.  This is what makes a generic start find the right basin.
 2. subset (presets fast and default): the solve on a larger stratified subsample.
 3. polish: the solve on every sample.  The result names the stages and their sample counts.
@@ -175,7 +175,6 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
 
     return {
         "solve": jax.jit(solve_one),
-        "solve_many": jax.jit(jax.vmap(solve_one, in_axes=(0, None))),
         "losses": jax.jit(jax.vmap(loss, in_axes=(0, None))),
         "residuals": data_residuals,
     }
@@ -396,10 +395,15 @@ def fit(
             starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
             order = np.argsort(np.asarray(compiled["losses"](starts, problem)), kind="stable")
             chosen = starts[jnp.asarray(order[:n_starts])]
-            us, results, steps, losses = compiled["solve_many"](chosen, problem)
-            losses = np.where(np.all(np.isfinite(np.asarray(us)), axis=1), np.asarray(losses), np.inf)
+            # One start after another: vmapped, every start ran the slowest one's steps with both
+            # sides of every branch of the solver (measured 0.87 s against 0.45 s for three
+            # starts on real paint).
+            solved = [compiled["solve"](u0, problem) for u0 in chosen]
+            losses = np.array([float(loss) if bool(jnp.all(jnp.isfinite(u_k))) else np.inf
+                               for u_k, _, _, loss in solved])
+            steps = [int(k) for _, _, k, _ in solved]
             best = int(np.argmin(losses))
-            u, status = _finite_or(us[best], chosen[0], _status_name(jax.tree.map(lambda x: x[best], results)))
+            u, status = _finite_or(solved[best][0], chosen[0], _status_name(solved[best][1]))
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
         elif name == "polish" and "subset" in problems:
