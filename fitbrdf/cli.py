@@ -2,7 +2,8 @@
 
 Exit codes: 0 success; 2 bad input or usage (one line on stderr, no traceback, no output
 file); 3 the fit ran but the solver did not report convergence (the result is still written,
-with its status); 4 (select) no candidate is within the budget.  A batch (`fit` over several files) carries on past a bad file, writes its
+with its status); 4 (select) no candidate is within the budget; 141 stdout was closed early
+(a pipe into head).  A batch (`fit` over several files) carries on past a bad file, writes its
 table, and exits 2 if any input was bad, else 3 if any fit did not converge.
 
 Work that runs longer than PROGRESS_DELAY_S shows a progress bar on stderr when stderr is a
@@ -18,6 +19,8 @@ import sys
 import threading
 
 EXIT_OK, EXIT_INPUT, EXIT_NOT_CONVERGED, EXIT_OVER_BUDGET = 0, 2, 3, 4
+# What a shell reports for a process that SIGPIPE stopped (128 + 13), as `cat | head` does.
+EXIT_PIPE = 141
 PROGRESS_DELAY_S = 2.0
 
 EXAMPLES = {
@@ -47,6 +50,7 @@ EXIT_CODES = """exit codes:
   2  bad input or usage (one line on stderr); in a batch, any bad file
   3  a fit did not converge (its result is still written, with its status)
   4  select: no candidate is within the budget (the lowest-BIC one is still reported and written)
+  141  the reader of stdout went away (a pipe into head); nothing more is printed
 """
 
 
@@ -325,13 +329,28 @@ def _refuse_overwrite(out: str, inputs: list[str], force: bool) -> None:
         raise FitbrdfError(f"{out}: exists; pass --force to overwrite it")
 
 
+def _strict_json(value):
+    """`value` with every non-finite float as None: Infinity and NaN are not JSON, and strict
+    parsers (browsers, jq, most languages) refuse them."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict_json(v) for v in value]
+    return value
+
+
+def _json_text(payload) -> str:
+    return json.dumps(_strict_json(payload), indent=2, allow_nan=False)
+
+
 def _write_json(path: str, payload: dict) -> None:
     from .io import atomic_output
 
     with atomic_output(path) as tmp:
         with open(tmp, "w") as fh:
-            json.dump(payload, fh, indent=2)
-            fh.write("\n")
+            fh.write(_json_text(payload) + "\n")
 
 
 class _Progress:
@@ -480,7 +499,7 @@ def _fit_one(args, path: str, options: dict) -> int:
             write_result_hdf5(args.out, payload)
         else:
             _write_json(args.out, payload)
-    print(json.dumps(payload, indent=2) if args.json else result.summary())
+    print(_json_text(payload) if args.json else result.summary())
     if scene is not None and not args.json:
         _print_scene_report(payload["scene"])
     if not result.converged:
@@ -561,7 +580,7 @@ def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> i
     if args.table:
         write_table(args.table, rows)
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(_json_text(rows))
     else:
         print(text_table(["file", "status", args.loss, "time (s)"],
                          [[r["file"], r["status"], format_value(r.get("loss_value")),
@@ -640,7 +659,7 @@ def _cmd_info(args) -> int:
         "reciprocity": reciprocity(samples),
     }
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(_json_text(info))
         return EXIT_OK
     print(f"{args.file}: {info['format']}" + (f", grid {info['grid']}" if info["grid"] else ""))
     print(f"  samples {info['samples']}, valid {info['valid']} ({100 * info['valid_fraction']:.1f}%), "
@@ -663,7 +682,7 @@ def _cmd_models(args) -> int:
 
     rows = model_rows()
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(_json_text(rows))
         return EXIT_OK
     print(text_table(
         ["lobe", "parameters", "reciprocal", "energy conserving", "isotropic", "model and paper"],
@@ -728,7 +747,7 @@ def _cmd_compare(args) -> int:
         speed_vs_error([c.speed_entry() for c in comparisons], error_label=f"{args.loss} error",
                        title=f"{os.path.basename(args.file)}: speed against error", path=args.plot)
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(_json_text(rows))
     else:
         metrics = [k.split(".", 1)[1] for k in rows[0] if k.startswith("metrics.")]
         loss = comparisons[0].result.loss
@@ -823,7 +842,7 @@ def _cmd_plot(args) -> int:
     else:
         residual_map(model, measured, title=f"{title}: log residual", **style)
     drawn = {"out": args.out, "kind": args.kind, "model": model.spec, "result": args.result, "data": args.data}
-    print(json.dumps(drawn, indent=2) if args.json else
+    print(_json_text(drawn) if args.json else
           f"wrote {args.out} ({args.kind}: {model.spec}" + (f" against {args.data})" if args.data else ")"))
     return EXIT_OK
 
@@ -874,7 +893,7 @@ def _cmd_render(args) -> int:
     if args.data:
         report["delta_e_2000"] = delta_e_2000(renders[0], renders[1], exposure=args.exposure)
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(_json_text(report))
         return EXIT_OK
     print(f"wrote {args.out} ({report['width']} x {report['height']}" + (": data, fit)" if args.data else ")"))
     if args.data:
@@ -891,7 +910,7 @@ def _cmd_export(args) -> int:
     exported = export(result, args.to)
     exported.write(args.out)
     if args.json:
-        print(json.dumps({"out": args.out, **exported.to_dict()}, indent=2))
+        print(_json_text({"out": args.out, **exported.to_dict()}))
         return EXIT_OK
     error = exported.conversion_error
     print(f"wrote {args.out} ({args.to}, {exported.model})")
@@ -986,7 +1005,7 @@ def _cmd_albedo(args) -> int:
                           title=f"{name}: directional albedo", path=args.plot)
         report["plot"] = args.plot
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(_json_text(report))
         return EXIT_OK
     source = f"{args.file}: directional albedo rho_hd in {args.angles} bands of theta_o"
     if data is not None:
@@ -1059,7 +1078,7 @@ def _cmd_select(args) -> int:
     if args.out and selection.chosen is not None:
         _write_json(args.out, {**selection.chosen.result.to_dict(), "selection": report})
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(_json_text(report))
     else:
         _print_selection(args, report)
     chosen = selection.chosen
@@ -1131,7 +1150,6 @@ COMMANDS = {"fit": _cmd_fit, "synth": _cmd_synth, "info": _cmd_info, "models": _
             "albedo": _cmd_albedo, "select": _cmd_select}
 
 
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import jax
@@ -1145,10 +1163,16 @@ def main(argv: list[str] | None = None) -> int:
     enable_compilation_cache()
 
     try:
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
+        sys.stdout.flush()  # here, so that a closed pipe is met inside the try
+        return code
     except FitbrdfError as exc:
         print(f"fitbrdf: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
+    except BrokenPipeError:
+        # Python would report the closed pipe again when it flushes stdout at exit.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE
     except OSError as exc:  # e.g. an output folder that does not exist or is read-only
         print(f"fitbrdf: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_INPUT

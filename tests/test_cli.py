@@ -169,3 +169,27 @@ def test_an_empty_cache_dir_or_one_that_cannot_be_made_switches_the_cache_off(tm
     blocker.write_text("")
     assert enable_compilation_cache("") is None
     assert enable_compilation_cache(str(blocker / "cache")) is None
+
+
+def test_a_closed_stdout_ends_the_command_silently_with_the_pipe_code():
+    # As `fitbrdf models | head -1` when head has gone: the read end is closed before the
+    # command writes anything.
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        proc = subprocess.run([sys.executable, "-m", "fitbrdf", "models"], cwd=ROOT, stdout=write_end,
+                              stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141, proc.stderr
+    assert proc.stderr == ""
+
+
+def test_json_output_is_strict_json_without_infinity_or_nan():
+    from fitbrdf.cli import _json_text
+
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    text = _json_text({"loss": float("inf"), "starts": [float("nan"), 1.5, np.float64(-np.inf)], "n": 3})
+    assert json.loads(text, parse_constant=refuse) == {"loss": None, "starts": [None, 1.5, None], "n": 3}
