@@ -1,6 +1,7 @@
 """Real measurements: every material of tests/test_realdata.py converges (the suite runs two),
 and the subsampling presets reach the exact preset's loss (three fits of 137,100 samples);
 about two minutes on a 2-core CPU."""
+import numpy as np
 import pytest
 
 from test_realdata import CASES, check_converges, real_fit
@@ -23,3 +24,7 @@ def test_subsampling_presets_reach_the_exact_loss(preset):
     subset = {"fast": 1 << 14, "default": 1 << 16}[preset]
     assert stages == [("scout", 4096), ("subset", subset), ("polish", result.n_samples)]
     assert [s["stage"] for s in exact.stages] == ["scout", "polish"] and exact.preset == "exact"
+    # The polish's standard errors come from the subset's J^T J (fitbrdf.fit.solve._SubsetCurvature).
+    for key, se in exact.uncertainty["standard_errors"].items():
+        ratio = np.asarray(result.uncertainty["standard_errors"][key]) / np.asarray(se)
+        assert np.all(np.abs(ratio - 1.0) < 0.1), (key, ratio)
