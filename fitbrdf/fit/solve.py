@@ -46,8 +46,8 @@ _STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonlinear_diverge
 # A scout stage that is not the last only chooses the basin and the start of the next stage.
 EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # After a subset stage has converged to the requested tolerance, the polish on every sample
-# starts within sampling error of its optimum; it stops at this looser tolerance, which
-# kept the fast and default presets' loss within 1e-12 of the exact preset's on real data.
+# starts within sampling error of its optimum; it stops at this looser tolerance, which kept
+# the fast and default presets' loss within 1e-7 of the exact preset's on measured paint.
 POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-6, 1e-8, 5
 # The energy stage re-solves on the scout's (or subset's) samples with penalty residuals and
 # then scales the result onto the bound: it needs the constrained basin, not its last digit.
@@ -262,9 +262,11 @@ class _SubsetCurvature:
         The subset optimum is within sampling error of the full one and the curvatures agree to
         sampling error, so one step finishes the job and a second pass confirms it.  atol bounds
         the loss (an RMS) below which nothing is left to gain.  Returns (u, stats, steps, status)."""
-        inverse = np.linalg.pinv(np.asarray(self._curvature(u)["normal"]), rcond=1e-12,
-                                 hermitian=True)
+        normal = np.asarray(self._curvature(u)["normal"])
         full = self.full_pass(u, self.full_problem)
+        if not np.all(np.isfinite(normal)):
+            return u, self.stats(u, full), 0, "nonfinite"
+        inverse = np.linalg.pinv(normal, rcond=1e-12, hermitian=True)
         status, steps = "nonlinear_max_steps_reached", POLISH_MAX_STEPS
         for step in range(POLISH_MAX_STEPS):
             sum_sq = float(full["errors"][loss_name]) ** 2
@@ -280,6 +282,33 @@ class _SubsetCurvature:
                 break
             u, full = trial, trial_full
         return u, self.stats(u, full), steps, status
+
+
+def _gauss_newton_refine(report, u, problem, loss_name: str, rtol: float, atol: float):
+    """Gauss-Newton steps with every sample's J^T J after a damped solve, each taken only if
+    it lowers the loss, until the predicted decrease is below rtol of the loss.
+
+    Levenberg-Marquardt stops when one step changes the parameters and the loss by less than
+    its tolerances; in a curved valley (ks, f0 and alpha on measured paint) its damping keeps
+    the steps that small short of the optimum: on paintedmetal the exact preset stopped 2.2e-4
+    above the loss that the subset presets' polish reached.  The undamped step from there
+    finishes the job, and the report it needs is the one the standard errors use anyway.
+    Returns (u, stats at u, steps, converged)."""
+    stats = report(u, problem)
+    for step in range(POLISH_MAX_STEPS):
+        sum_sq = float(stats["errors"][loss_name]) ** 2
+        gradient, normal = np.asarray(stats["gradient"]), np.asarray(stats["normal"])
+        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(normal))):
+            return u, stats, step, False  # overflowed residuals: nothing to step on
+        delta = -np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ gradient
+        if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
+            return u, stats, step, True
+        trial = u + jnp.asarray(delta, u.dtype)
+        trial_stats = report(trial, problem)
+        if not float(trial_stats["errors"][loss_name]) ** 2 < sum_sq:
+            return u, stats, step, False
+        u, stats = trial, trial_stats
+    return u, stats, POLISH_MAX_STEPS, False
 
 
 def stratified_subset(samples: Samples, size: int, seed: int = 0) -> Samples:
@@ -418,6 +447,12 @@ def fit(
             u_new, result, steps, loss_value = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
             record.update(iterations=int(steps), loss_value=float(loss_value))
+        # Only after a converged solve: a user's max_steps bounds the work, and a fit that
+        # ran out of steps says so rather than being finished by other means.
+        if index == len(stage_data) - 1 and final_stats is report and status == "successful":
+            u, stats, refine_steps, refined = _gauss_newton_refine(report, u, problem, metric.name, rtol, atol)
+            record.update(refine_steps=refine_steps, refine_converged=refined,
+                          loss_value=float(stats["errors"][metric.name]))
         record.update(status=status, time_s=time.perf_counter() - t_stage)
         stages.append(record)
     timings["solve"] = time.perf_counter() - t0 - timings["prepare"]
