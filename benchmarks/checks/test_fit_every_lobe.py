@@ -1,6 +1,7 @@
 """Every registered lobe fitted from its generic start (tests/test_fit_models.py's checks; the
 timed suite runs its representatives): without noise to 1e-3, and with 2% noise within three
-standard errors.  About 13 minutes on a 2-core CPU."""
+standard errors.  On a 2-core CPU about 4 minutes with a warm compilation cache (after
+`pytest tests`), 15 with an empty one."""
 import pytest
 
 from fitbrdf import LOBES
