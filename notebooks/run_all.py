@@ -5,7 +5,7 @@
 
 Each notebook runs top to bottom in a fresh kernel, with the repository root as working
 directory and JAX on the CPU (unless JAX_PLATFORMS says otherwise), which is how
-notebooks/test_notebooks.py (part of the suite) runs them; the file is replaced only when
+notebooks/test_notebooks.py (`pytest notebooks/`) runs them; the file is replaced only when
 every cell succeeded.
 Cell timing metadata is not recorded, so that a re-run changes the file only where an
 output changed.
