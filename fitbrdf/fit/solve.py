@@ -241,74 +241,43 @@ class _SubsetCurvature:
         self.report, self.full_pass = report, full_pass
         self.full_problem, self.subset_problem = full_problem, subset_problem
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
-        self._curvature_at = None
 
-    def _curvature(self, u):
-        if self._curvature_at is None or not bool(jnp.all(self._curvature_at[0] == u)):
-            self._curvature_at = (u, self.report(u, self.subset_problem))
-        return self._curvature_at[1]
-
-    def stats(self, u, full=None):
-        curvature = self._curvature(u)
-        full = full if full is not None else self.full_pass(u, self.full_problem)
+    def stats(self, u):
+        curvature = self.report(u, self.subset_problem)
+        full = self.full_pass(u, self.full_problem)
         return {"errors": full["errors"], "gradient": full["gradient"], "normal": curvature["normal"],
                 "meat": self.meat_factor * curvature["meat"], "derivative": curvature["derivative"]}
 
-    def polish(self, u, loss_name: str, rtol: float, atol: float):
-        """Gauss-Newton steps on every sample from the subset stage's optimum, with the subset's
-        J^T J and the full gradient, each taken only if it lowers the full loss, until the
-        predicted decrease is below rtol of the loss.
 
-        The subset optimum is within sampling error of the full one and the curvatures agree to
-        sampling error, so one step finishes the job and a second pass confirms it.  atol bounds
-        the loss (an RMS) below which nothing is left to gain.  Returns (u, stats, steps, status)."""
-        normal = np.asarray(self._curvature(u)["normal"])
-        full = self.full_pass(u, self.full_problem)
-        if not np.all(np.isfinite(normal)):
-            return u, self.stats(u, full), 0, "nonfinite"
-        inverse = np.linalg.pinv(normal, rcond=1e-12, hermitian=True)
-        status, steps = "nonlinear_max_steps_reached", POLISH_MAX_STEPS
-        for step in range(POLISH_MAX_STEPS):
-            sum_sq = float(full["errors"][loss_name]) ** 2
-            gradient = np.asarray(full["gradient"])
-            delta = -inverse @ gradient
-            if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
-                status, steps = "successful", step
-                break
-            trial = u + jnp.asarray(delta, u.dtype)
-            trial_full = self.full_pass(trial, self.full_problem)
-            if not float(trial_full["errors"][loss_name]) ** 2 < sum_sq:
-                status, steps = "successful", step
-                break
-            u, full = trial, trial_full
-        return u, self.stats(u, full), steps, status
+def _gauss_newton_steps(stats_at, u, loss_name: str, rtol: float, atol: float):
+    """Gauss-Newton steps from u, each taken only if it lowers the loss, until the predicted
+    decrease is below rtol of the loss (atol bounds the loss, an RMS, below which nothing is
+    left to gain).  stats_at(u) gives the errors, the gradient J^T r and the curvature J^T J.
 
-
-def _gauss_newton_refine(report, u, problem, loss_name: str, rtol: float, atol: float):
-    """Gauss-Newton steps with every sample's J^T J after a damped solve, each taken only if
-    it lowers the loss, until the predicted decrease is below rtol of the loss.
-
-    Levenberg-Marquardt stops when one step changes the parameters and the loss by less than
-    its tolerances; in a curved valley (ks, f0 and alpha on measured paint) its damping keeps
-    the steps that small short of the optimum: on paintedmetal the exact preset stopped 2.2e-4
-    above the loss that the subset presets' polish reached.  The undamped step from there
-    finishes the job, and the report it needs is the one the standard errors use anyway.
-    Returns (u, stats at u, steps, converged)."""
-    stats = report(u, problem)
+    Two uses.  The polish after a subset stage (stats from _SubsetCurvature): the subset
+    optimum is within sampling error of the full one and so are the curvatures, so one step
+    finishes the job and a second pass confirms it.  The refinement after a damped solve on
+    every sample: Levenberg-Marquardt stops when one step changes the parameters and the loss
+    by less than its tolerances, and in a curved valley (ks, f0 and alpha on measured paint)
+    its damping keeps the steps that small short of the optimum: on paintedmetal the exact
+    preset stopped 2.2e-4 above the loss that the subset presets reached.
+    Returns (u, stats at u, steps, why it stopped: "converged", "no decrease", "nonfinite" or
+    "max steps")."""
+    stats = stats_at(u)
     for step in range(POLISH_MAX_STEPS):
         sum_sq = float(stats["errors"][loss_name]) ** 2
         gradient, normal = np.asarray(stats["gradient"]), np.asarray(stats["normal"])
         if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(normal))):
-            return u, stats, step, False  # overflowed residuals: nothing to step on
+            return u, stats, step, "nonfinite"  # overflowed residuals: nothing to step on
         delta = -np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ gradient
         if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
-            return u, stats, step, True
+            return u, stats, step, "converged"
         trial = u + jnp.asarray(delta, u.dtype)
-        trial_stats = report(trial, problem)
+        trial_stats = stats_at(trial)
         if not float(trial_stats["errors"][loss_name]) ** 2 < sum_sq:
-            return u, stats, step, False
+            return u, stats, step, "no decrease"
         u, stats = trial, trial_stats
-    return u, stats, POLISH_MAX_STEPS, False
+    return u, stats, POLISH_MAX_STEPS, "max steps"
 
 
 def stratified_subset(samples: Samples, size: int, seed: int = 0) -> Samples:
@@ -440,7 +409,9 @@ def fit(
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
                                          problems["subset"], stage.weight, subset.weight)
             final_stats = lambda u_at, _problem_at: curvature.stats(u_at)  # noqa: E731
-            u, stats, steps, status = curvature.polish(u, metric.name, max(rtol, POLISH_RTOL), max(atol, POLISH_ATOL))
+            u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, metric.name, max(rtol, POLISH_RTOL),
+                                                       max(atol, POLISH_ATOL))
+            status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
             record.update(iterations=steps, loss_value=float(stats["errors"][metric.name]), solver="gauss-newton",
                           curvature_samples=subset.n)
         else:
@@ -450,8 +421,9 @@ def fit(
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
         if index == len(stage_data) - 1 and final_stats is report and status == "successful":
-            u, stats, refine_steps, refined = _gauss_newton_refine(report, u, problem, metric.name, rtol, atol)
-            record.update(refine_steps=refine_steps, refine_converged=refined,
+            u, stats, refine_steps, why = _gauss_newton_steps(lambda u_at: report(u_at, problem), u, metric.name,
+                                                              rtol, atol)
+            record.update(refine_steps=refine_steps, refine_converged=why == "converged",
                           loss_value=float(stats["errors"][metric.name]))
         record.update(status=status, time_s=time.perf_counter() - t_stage)
         stages.append(record)
