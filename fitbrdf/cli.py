@@ -1129,9 +1129,10 @@ def _print_selection(args, report: dict) -> None:
         if feature["needed"] is None:
             print(f"feature {name}: {feature['reason']}")
         else:
+            gain = feature["relative_gain"]
             print(f"feature {name}: {'needed' if feature['needed'] else 'not needed'} "
                   f"({feature['without']} {feature['error_without']:.4g} -> {feature['with']} "
-                  f"{feature['error_with']:.4g}, {100 * feature['relative_gain']:.1f}% lower, "
+                  f"{feature['error_with']:.4g}, {100 * abs(gain):.1f}% {'lower' if gain >= 0 else 'higher'}, "
                   f"delta BIC {feature['delta_bic']:.4g})")
     if scene:
         print(f"scene: {scene['source']} ({scene['kind']}): {100 * scene['covered']:.1f}% of its light on data "
