@@ -19,6 +19,11 @@ from .fit import FitResult, fit
 from .io import Samples
 
 
+def parameter_count(model) -> int:
+    """Free parameters: one per scalar, one per channel of a per-channel parameter."""
+    return int(sum(np.size(v) for v in model.params().values()))
+
+
 def evaluation_time(model, samples: Samples, repeats: int = 5) -> float:
     """Seconds per sample of the jitted model on the valid pairs of `samples`."""
     data = samples.only_valid()
@@ -40,8 +45,7 @@ class Comparison:
 
     @property
     def n_params(self) -> int:
-        """Free parameters: one per scalar, one per channel of a per-channel parameter."""
-        return int(sum(np.size(v) for v in self.result.model.params().values()))
+        return parameter_count(self.result.model)
 
     def row(self, **first) -> dict:
         """A flat table row (fitbrdf.tables): the columns `first`, then the comparison."""

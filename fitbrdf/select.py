@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from .compare import evaluation_time
+from .compare import evaluation_time, parameter_count
 from .errors import FitbrdfError
 from .fit import METRICS, FitResult, fit, get_metric
 from .fit.losses import metric_error, residual_scale
@@ -141,11 +141,6 @@ class Selection:
                 "scene": self.scene, "perceptual": self.perceptual, "notes": self.notes}
 
 
-def n_params(spec: str, n_channels: int = 3) -> int:
-    """Free parameters of a spec: one per scalar, one per channel of a per-channel parameter."""
-    return int(sum(np.size(v) for v in make_model(spec, n_channels=n_channels).params().values()))
-
-
 def model_errors(model, data: Samples, measure) -> dict[str, float]:
     """Every metric's error of `model` on the valid samples `data` under the measure (N,)."""
     geometry = local_geometry(jnp.asarray(data.wi), jnp.asarray(data.wo))
@@ -179,9 +174,8 @@ def information_criteria(error: float, k: int, n: float) -> tuple[float, float]:
 
 def _order_by_cost(specs, data: Samples) -> list[Candidate]:
     timing = stratified_subset(data, EVAL_TIMING_SAMPLES)
-    out = [Candidate(spec, n_params(spec, data.n_channels),
-                     evaluation_time(make_model(spec, n_channels=data.n_channels), timing, repeats=3))
-           for spec in specs]
+    models = {spec: make_model(spec, n_channels=data.n_channels) for spec in specs}
+    out = [Candidate(spec, parameter_count(m), evaluation_time(m, timing, repeats=3)) for spec, m in models.items()]
     return sorted(out, key=lambda c: (c.n_params, c.time_per_sample_s))
 
 

@@ -381,7 +381,7 @@ def fit(
 
     stages, u, stats = [], None, None
     report = _compiled_report(layout, metric.name)
-    final_stats = report  # (u, problem of every sample) -> statistics at u
+    curvature = None  # a _SubsetCurvature once the polish takes the subset's
     problems = {}
     for index, (name, stage) in enumerate(stage_data):
         compiled = _compiled(layout, metric.name, solver,
@@ -408,7 +408,6 @@ def fit(
             subset = dict(stage_data)["subset"]
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
                                          problems["subset"], stage.weight, subset.weight)
-            final_stats = lambda u_at, _problem_at: curvature.stats(u_at)  # noqa: E731
             u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, metric.name, max(rtol, POLISH_RTOL),
                                                        max(atol, POLISH_ATOL))
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
@@ -420,7 +419,7 @@ def fit(
             record.update(iterations=int(steps), loss_value=float(loss_value))
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
-        if index == len(stage_data) - 1 and final_stats is report and status == "successful":
+        if index == len(stage_data) - 1 and curvature is None and status == "successful":
             u, stats, refine_steps, why = _gauss_newton_steps(lambda u_at: report(u_at, problem), u, metric.name,
                                                               rtol, atol)
             record.update(refine_steps=refine_steps, refine_converged=why == "converged",
@@ -464,7 +463,7 @@ def fit(
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
     # The last stage always holds every sample.
-    stats = stats or final_stats(u, problem)
+    stats = stats or (curvature.stats(u) if curvature else report(u, problem))
     if stages[-1]["loss_value"] is None:
         stages[-1]["loss_value"] = float(stats["errors"][metric.name])
     errors = {k: float(v) for k, v in stats["errors"].items()}
@@ -475,7 +474,7 @@ def fit(
                                  derivative)
     at_bound = np.abs(derivative) < 1e-6 * np.maximum(np.abs(derivative).max(), 1e-300)
     spread = uncertainty.summarise(cov, layout.names(), layout, at_bound)
-    if final_stats is not report and cov is not None:
+    if curvature is not None and cov is not None:
         spread["method"] += (f"; J^T J and J^T diag(r^2) J from the {subset.n}-sample stratified subset, "
                              "as estimates of every sample's")
     lobe_report = _lobe_report(fitted, reduced_data, metric.name)
