@@ -22,6 +22,7 @@ linearised weighting, which is exact for the lobes that are affine in their scal
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -163,7 +164,8 @@ def _interior(value, bounds):
 def _set(model: LobeSum, index: int, name: str, value) -> LobeSum:
     lobe = model.lobes[index]
     current = getattr(lobe, name)
-    new = jnp.broadcast_to(jnp.asarray(value, dtype=current.dtype), current.shape)
+    # Broadcast in numpy: jnp's broadcast and cast compile on first use of each shape.
+    new = jnp.asarray(np.broadcast_to(np.asarray(value, dtype=current.dtype), current.shape))
     return eqx.tree_at(lambda m: getattr(m.lobes[index], name), model, new)
 
 
@@ -223,17 +225,25 @@ def _solve_scales(model: LobeSum, entries, geometry, y, sqrt_weight) -> LobeSum:
     return model
 
 
-def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features: Features,
-               keep_start: bool) -> jnp.ndarray:
-    """N_CANDIDATES unconstrained starts: (the start,) the data's estimate at several widths and a
-    roughness grid, each with its scale parameters solved for."""
-    geometry = local_geometry(jnp.asarray(scout.wi), jnp.asarray(scout.wo))
-    y = jnp.asarray(scout.value)
+@functools.partial(jax.jit, static_argnums=3)
+def _geometry_and_slope(wi, wo, y, metric: Metric):
+    """The samples' geometry and the metric's slope d'(y) at the data (one compiled program,
+    where eagerly each operation compiled on first use)."""
+    geometry = local_geometry(wi, wo)
     prepared = metric.prepare(y, geometry.cos_i)
-    # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2.
     _, slope = jax.jvp(lambda f: metric.difference(f, prepared, geometry.cos_i), (y,), (jnp.ones_like(y),))
+    return geometry, slope
+
+
+def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features: Features,
+               keep_start: bool) -> np.ndarray:
+    """N_CANDIDATES unconstrained starts (rows): (the start,) the data's estimate at several
+    widths and a roughness grid, each with its scale parameters solved for."""
+    geometry, slope = _geometry_and_slope(jnp.asarray(scout.wi), jnp.asarray(scout.wo), jnp.asarray(scout.value),
+                                          metric)
+    # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2.
     sqrt_weight = np.sqrt(scout.weight)[:, None] * np.abs(np.asarray(slope))
-    y = np.asarray(y)
+    y = scout.value
 
     has_width = any(name in WIDTH_FROM_ALPHA for lobe in start.lobes for name in lobe.bounds)
     widths = [features.alpha * f for f in (1.0, 1.0 / 3.0, 3.0)] + list(ROUGHNESS_GRID) if has_width else [features.alpha]
@@ -245,6 +255,6 @@ def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features:
         models.append(_solve_scales(estimate, entries, geometry, y, sqrt_weight) if entries else estimate)
     if not keep_start:
         models.append(start)
-    us = [layout.to_unconstrained(m) for m in models[:N_CANDIDATES]]
+    us = [np.asarray(layout.compiled_to_unconstrained(m)) for m in models[:N_CANDIDATES]]
     us += [us[-1]] * (N_CANDIDATES - len(us))
-    return jnp.stack(us)
+    return np.stack(us)

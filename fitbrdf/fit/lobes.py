@@ -45,22 +45,19 @@ def order_by_width(model: LobeSum) -> LobeSum:
     return LobeSum(tuple(lobes), model.labels, model.spec)
 
 
-def report(model: LobeSum, geometry, loss_of, weight, loss_value: float) -> list[dict]:
+def report(model: LobeSum, radiance, loss_without, loss_value: float) -> list[dict]:
     """Per lobe: its share of the reflected radiance under the sample measure, the loss without
     it, and a note when it adds nothing or coincides with another lobe of its family.
 
-    loss_of(f) gives the fitted metric's error of model values f (N, C); weight is (N,)."""
-    per_lobe = [np.asarray(lobe.eval(geometry)) for lobe in model.lobes]
-    cos_i = np.asarray(geometry.cos_i)[:, None]
-    radiance = [float(np.sum(weight[:, None] * f * cos_i)) for f in per_lobe]
-    total = sum(radiance) or 1.0
+    radiance (L,) is each lobe's reflected radiance under the sample measure (any common
+    factor), loss_without (L,) the fitted metric's error of the model without that lobe."""
+    total = float(np.sum(radiance)) or 1.0
     out = []
     for k, (label, lobe) in enumerate(zip(model.labels, model.lobes)):
-        without = sum(f for j, f in enumerate(per_lobe) if j != k) if len(per_lobe) > 1 else 0.0 * per_lobe[0]
-        loss_without = float(loss_of(without))
-        entry = {"label": label, "share": radiance[k] / total, "loss_without": loss_without, "note": ""}
-        if len(per_lobe) > 1 and (entry["share"] < NEGLIGIBLE_SHARE
-                                  or loss_without <= loss_value * (1.0 + NEGLIGIBLE_LOSS_CHANGE)):
+        entry = {"label": label, "share": float(radiance[k]) / total, "loss_without": float(loss_without[k]),
+                 "note": ""}
+        if len(model.lobes) > 1 and (entry["share"] < NEGLIGIBLE_SHARE
+                                     or entry["loss_without"] <= loss_value * (1.0 + NEGLIGIBLE_LOSS_CHANGE)):
             entry["note"] = "adds nothing: the fit is as good without it"
         w_k = width(lobe)
         for j in range(k):

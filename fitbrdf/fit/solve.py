@@ -272,7 +272,7 @@ def _gauss_newton_steps(stats_at, u, loss_name: str, rtol: float, atol: float):
         delta = -np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ gradient
         if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
             return u, stats, step, "converged"
-        trial = u + jnp.asarray(delta, u.dtype)
+        trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
         trial_stats = stats_at(trial)
         if not float(trial_stats["errors"][loss_name]) ** 2 < sum_sq:
             return u, stats, step, "no decrease"
@@ -326,7 +326,7 @@ def _stage_tolerances(name: str, last: bool, max_steps: int, rtol: float, atol: 
 
 
 def _finite_or(u_new, u_old, status):
-    if bool(jnp.all(jnp.isfinite(u_new))):
+    if np.all(np.isfinite(np.asarray(u_new))):
         return u_new, status
     return u_old, "nonfinite"
 
@@ -392,16 +392,16 @@ def fit(
         if u is None:
             starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
             order = np.argsort(np.asarray(compiled["losses"](starts, problem)), kind="stable")
-            chosen = starts[jnp.asarray(order[:n_starts])]
+            chosen = starts[order[:n_starts]]
             # One start after another: vmapped, every start ran the slowest one's steps with both
             # sides of every branch of the solver (measured 0.87 s against 0.45 s for three
             # starts on real paint).
-            solved = [compiled["solve"](u0, problem) for u0 in chosen]
-            losses = np.array([float(loss) if bool(jnp.all(jnp.isfinite(u_k))) else np.inf
+            solved = [compiled["solve"](jnp.asarray(u0, dtype), problem) for u0 in chosen]
+            losses = np.array([float(loss) if np.all(np.isfinite(np.asarray(u_k))) else np.inf
                                for u_k, _, _, loss in solved])
             steps = [int(k) for _, _, k, _ in solved]
             best = int(np.argmin(losses))
-            u, status = _finite_or(solved[best][0], chosen[0], _status_name(solved[best][1]))
+            u, status = _finite_or(solved[best][0], jnp.asarray(chosen[0], dtype), _status_name(solved[best][1]))
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
         elif name == "polish" and "subset" in problems:
@@ -429,29 +429,30 @@ def fit(
     timings["solve"] = time.perf_counter() - t0 - timings["prepare"]
 
     t_report = time.perf_counter()
-    fitted = layout.to_model(u)
+    fitted = layout.compiled_to_model(u)
     if len(set(map(type, fitted.lobes))) < len(fitted.lobes):
         fitted = lobes.order_by_width(fitted)
-        ordered = layout.to_unconstrained(fitted)
-        if not bool(jnp.all(ordered == u)):
+        ordered = layout.compiled_to_unconstrained(fitted)
+        if not np.array_equal(np.asarray(ordered), np.asarray(u)):
             u, stats = ordered, None
     # The largest sample set short of all of them (the subset's, else the scout's): the energy
     # stage and the lobe report need the shape of the data, not every sample.
-    reduced_data = stage_data[1][1] if len(stage_data) > 2 else stage_data[0][1]
+    reduced_name = stage_data[1][0] if len(stage_data) > 2 else stage_data[0][0]
+    reduced_data, reduced_problem = dict(stage_data)[reduced_name], problems[reduced_name]
     rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
     energy_record = {"max_albedo": rho.tolist(), "theta_deg": np.degrees(theta_at).tolist(), "constrained": False}
     if energy and rho.max() > 1.0 + constraints.SLACK:
         t_energy = time.perf_counter()
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
                              max(atol, EARLY_ATOL), energy=True)
-        u_new, result, steps, _ = compiled["solve"](u, _problem(reduced_data, dtype, metric.name))
+        u_new, result, steps, _ = compiled["solve"](u, reduced_problem)
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
-        fitted = layout.to_model(u)
+        fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
         if rho.max() > 1.0 + constraints.SLACK:
-            geometry = local_geometry(jnp.asarray(stage_data[0][1].wi), jnp.asarray(stage_data[0][1].wo))
-            fitted = constraints.scale_down(fitted, init._scale_entries(fitted, geometry), rho * (1.0 + constraints.SLACK))
-            u = layout.to_unconstrained(fitted)
+            entries = init._scale_entries(fitted, problems["scout"].geometry)
+            fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
+            u = layout.compiled_to_unconstrained(fitted)
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         stats = None
         # The fit's status stays the data solve's: the scaling meets the bound whatever the
@@ -477,7 +478,8 @@ def fit(
     if curvature is not None and cov is not None:
         spread["method"] += (f"; J^T J and J^T diag(r^2) J from the {subset.n}-sample stratified subset, "
                              "as estimates of every sample's")
-    lobe_report = _lobe_report(fitted, reduced_data, metric.name)
+    radiance, loss_without = (np.asarray(v) for v in _lobe_terms(fitted, reduced_problem, metric.name))
+    lobe_report = lobes.report(fitted, radiance, loss_without, float(_loss_of(fitted, reduced_problem, metric.name)))
     timings["report"] = time.perf_counter() - t_report
     return FitResult(
         model=fitted,
@@ -507,14 +509,21 @@ def fit(
 _max_albedo = jax.jit(constraints.max_albedo)
 
 
-def _lobe_report(model: LobeSum, stage: Samples, metric_name: str) -> list[dict]:
-    geometry = local_geometry(jnp.asarray(stage.wi), jnp.asarray(stage.wo))
-    metric = METRICS[metric_name]
-    prepared = metric.prepare(jnp.asarray(stage.value), geometry.cos_i)
-    scale = np.asarray(residual_scale(jnp.asarray(stage.weight), stage.n_channels))[:, None]
+@functools.partial(jax.jit, static_argnums=2)
+def _loss_of(model: LobeSum, problem: _Problem, metric_name: str):
+    return jnp.sqrt(jnp.sum(_scaled_difference(model.eval(problem.geometry), problem, metric_name) ** 2))
 
-    def loss_of(f):
-        d = scale * np.asarray(metric.difference(jnp.asarray(f), prepared, geometry.cos_i))
-        return np.sqrt(np.sum(d * d))
 
-    return lobes.report(model, geometry, loss_of, stage.weight, float(loss_of(model.eval(geometry))))
+@functools.partial(jax.jit, static_argnums=2)
+def _lobe_terms(model: LobeSum, problem: _Problem, metric_name: str):
+    """Per lobe, its reflected radiance under the sample measure (the squared residual scale
+    is proportional to it, zero on padding) and the metric's error of the model without it."""
+    per_lobe = [lobe.eval(problem.geometry) for lobe in model.lobes]
+    cos_weight = (problem.scale**2 * problem.geometry.cos_i)[:, None]
+    radiance = jnp.stack([jnp.sum(cos_weight * f) for f in per_lobe])
+    loss_without = []
+    for k in range(len(per_lobe)):
+        others = [f for j, f in enumerate(per_lobe) if j != k] or [jnp.zeros_like(per_lobe[0])]
+        difference = _scaled_difference(functools.reduce(jnp.add, others), problem, metric_name)
+        loss_without.append(jnp.sqrt(jnp.sum(difference**2)))
+    return radiance, jnp.stack(loss_without)

@@ -14,6 +14,7 @@ still a valid start.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -87,6 +88,18 @@ class Layout:
             parts.append(jnp.ravel(e.unconstrained(getattr(lobe, e.name))))
         return jnp.concatenate(parts)
 
+    @property
+    def compiled_to_unconstrained(self):
+        """to_unconstrained compiled, for callers outside a jit: run eagerly, each of its
+        operations is compiled on first use for its shape (about 30 ms each, a fit's cold
+        start ran about a hundred of them)."""
+        return _compiled_method(self, "to_unconstrained")
+
+    @property
+    def compiled_to_model(self):
+        """to_model compiled, for callers outside a jit (see compiled_to_unconstrained)."""
+        return _compiled_method(self, "to_model")
+
     def to_model(self, u) -> LobeSum:
         """Physical model from the unconstrained vector; jit-safe (no checks)."""
         values: dict[str, dict] = {label: {} for label in self.labels}
@@ -95,6 +108,12 @@ class Layout:
             values[e.label][e.name] = e.physical(piece)
         lobes = tuple(cls(**values[label]) for cls, label in zip(self.lobe_classes, self.labels))
         return LobeSum(lobes, self.labels, self.spec)
+
+
+# By value: every fit builds its own Layout, and equal layouts share the compiled function.
+@functools.lru_cache(maxsize=128)
+def _compiled_method(layout: Layout, name: str):
+    return jax.jit(getattr(layout, name))
 
 
 def _forward(u, lo, hi):
