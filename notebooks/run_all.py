@@ -4,7 +4,8 @@
     python notebooks/run_all.py 02_fit_merl      # some of them, by name (.ipynb optional)
 
 Each notebook runs top to bottom in a fresh kernel, with the repository root as working
-directory and JAX on the CPU (unless JAX_PLATFORMS says otherwise), which is how
+directory, JAX on the CPU (unless JAX_PLATFORMS says otherwise) and fitbrdf's compilation
+cache on (fitbrdf.cache; FITBRDF_CACHE_DIR names the folder), which is how
 notebooks/test_notebooks.py (`pytest notebooks/`) runs them; the file is replaced only when
 every cell succeeded.
 Cell timing metadata is not recorded, so that a re-run changes the file only where an
@@ -40,8 +41,14 @@ def execute(nb: nbformat.NotebookNode, timeout: int = CELL_TIMEOUT_S) -> nbforma
     # change the printed digits.
     env = dict(os.environ)
     env.setdefault("JAX_PLATFORMS", "cpu")
+    # The kernel keeps its compiled programs in fitbrdf's cache, as the command-line tool does
+    # (FITBRDF_CACHE_DIR; the tests set it to theirs), so that notebooks fitting the same models
+    # compile them once: 04 and 05 took half the time after 02.  Nothing a notebook prints
+    # depends on it.
+    cache = "from fitbrdf.cache import enable_compilation_cache; enable_compilation_cache()"
     client = NotebookClient(nb, timeout=timeout, kernel_name=KERNEL, resources={"metadata": {"path": str(ROOT)}},
-                            record_timing=False, coalesce_streams=True)
+                            record_timing=False, coalesce_streams=True,
+                            extra_arguments=[f"--IPKernelApp.exec_lines={cache}"])
     client.execute(env=env)
     return nb
 
