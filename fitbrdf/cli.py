@@ -190,6 +190,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "each parameter and its standard error): .csv or .h5")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out or --table file")
     p.add_argument("--json", action="store_true", help="print the result (a batch: its table rows) as JSON")
+    p.add_argument("--devices", type=_positive_int, metavar="N",
+                   help="a batch: fit N files at once, one per device (default: every device JAX has; on a "
+                   "CPU, N devices are made, one per core to use)")
+    p.add_argument("--distributed", action="store_true",
+                   help="a batch across processes (hosts): join them with jax.distributed, each fitting its "
+                   "share of the files; process 0 prints and writes the table.  The coordinator, process "
+                   "count and id come from the options below, or from the cluster (SLURM, Open MPI, ...)")
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="with --distributed: process 0's address")
+    p.add_argument("--num-processes", type=_positive_int, metavar="N", help="with --distributed")
+    p.add_argument("--process-id", type=_non_negative_int, metavar="K", help="with --distributed")
 
     p = sub.add_parser("synth", help="write a MERL .binary or .h5 sample file from a model",
                        epilog=_epilog("synth"), formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -462,9 +472,13 @@ def _cmd_fit(args) -> int:
     paths, unmatched = _expand_inputs(args.files)
     parse_spec(args.model)
     options = _fit_options(args)
-    if args.scene and (len(paths) + len(unmatched) != 1 or args.table):
+    if args.scene and (len(paths) + len(unmatched) != 1 or args.table or args.distributed):
         raise FitbrdfError("--scene weights the fit of one FILE; for several files run fit once per file")
-    if len(paths) + len(unmatched) == 1 and not args.table:
+    if not args.distributed and (args.coordinator or args.num_processes or args.process_id is not None):
+        raise FitbrdfError("--coordinator, --num-processes and --process-id go with --distributed")
+    if args.distributed:
+        _join_processes(args)
+    elif len(paths) + len(unmatched) == 1 and not args.table:
         if unmatched:
             raise FitbrdfError(f"{unmatched[0]}: no file matches")
         return _fit_one(args, paths[0], options)
@@ -542,41 +556,79 @@ def _print_scene_report(report: dict) -> None:
           f"max {de['max']:.3g} ({de['pixels']} pixels)")
 
 
-def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> int:
+def _join_processes(args) -> None:
+    """jax.distributed.initialize, from the options or the cluster's environment."""
+    import jax
+
     from .errors import FitbrdfError
-    from .fit import fit
-    from .io import read_samples
+
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except (ValueError, RuntimeError) as exc:
+        message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise FitbrdfError(f"--distributed: could not join the processes: {message}") from None
+
+
+def _batch_devices(count: int | None) -> list:
+    """The devices a batch fits on: `count` of them, else all.  JAX makes its CPU devices
+    when it starts, from XLA_FLAGS, which is why this runs before any computation."""
+    from .errors import FitbrdfError
+    from .fit.batch import cpu_devices_flag
+
+    if count is not None:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {cpu_devices_flag(count)}".strip()
+    import jax
+
+    devices = jax.local_devices()
+    if count is not None and count > len(devices):
+        raise FitbrdfError(f"--devices {count}: this process has {len(devices)} {devices[0].platform} device(s)")
+    return devices[:count] if count else devices
+
+
+def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> int:
+    import jax
+
+    from .errors import FitbrdfError
+    from .fit.batch import fit_files
     from .tables import check_path, failure_row, format_value, result_row, text_table, write_table
 
     n_files = len(paths) + len(unmatched)
+    writer = jax.process_index() == 0 if args.distributed else True
     if args.out:
         raise FitbrdfError(f"--out holds the result of one file; for {n_files} files use --table FILE.csv or .h5")
     if args.table:
         check_path(args.table)
         _refuse_overwrite(args.table, paths + ([args.weights] if args.weights else []), args.force)
+    devices = _batch_devices(args.devices)
     rows, bad, unconverged = [], [], []
-    with _Progress(len(paths), "fitting", "file") as progress:
+    share = len(range(jax.process_index(), len(paths), jax.process_count()))
+    with _Progress(share, f"fitting on {len(devices)} device{'s' if len(devices) > 1 else ''}", "file") as progress:
         def failed(file, message):
             rows.append(failure_row(message, file=file, model=args.model))
             bad.append(file)
-            progress.write(f"fitbrdf: error: {message}")
+            if writer:
+                progress.write(f"fitbrdf: error: {message}")
 
         for pattern in unmatched:
             failed(pattern, f"{pattern}: no file matches")
-        for path in paths:
-            progress.describe(f"fitting {os.path.basename(path)}")
-            try:
-                result = fit(read_samples(path), args.model, **options)
-            except FitbrdfError as exc:
-                failed(path, str(exc))
-            except OSError as exc:
-                failed(path, f"{exc.filename or path}: {exc.strerror or exc}")
-            else:
-                rows.append(result_row(result.to_dict(), file=path))
-                if not result.converged:
-                    unconverged.append(path)
-                    progress.write(f"fitbrdf: warning: {path}: the solver stopped with status {result.status}")
-            progress.update()
+        outcomes = fit_files(paths, args.model, devices=devices, on_done=lambda outcome: progress.update(),
+                             **options)
+        for outcome in outcomes:
+            if outcome.result is None:
+                failed(outcome.path, outcome.error)
+                continue
+            rows.append(result_row(outcome.result, file=outcome.path))
+            if not outcome.converged:
+                unconverged.append(outcome.path)
+                if writer:
+                    progress.write(f"fitbrdf: warning: {outcome.path}: the solver stopped with status "
+                                   f"{outcome.result['status']}")
+    code = EXIT_INPUT if bad else EXIT_NOT_CONVERGED if unconverged else EXIT_OK
+    if not writer:
+        return code
     if args.table:
         write_table(args.table, rows)
     if args.json:
@@ -592,7 +644,7 @@ def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> i
     if unconverged:
         print(f"fitbrdf: {len(unconverged)} of {n_files} fits did not converge: {', '.join(unconverged)}",
               file=sys.stderr)
-    return EXIT_INPUT if bad else EXIT_NOT_CONVERGED if unconverged else EXIT_OK
+    return code
 
 
 def _cmd_synth(args) -> int:

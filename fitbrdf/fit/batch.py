@@ -1,0 +1,158 @@
+"""Many files, one model: fits spread over the local devices and, with jax.distributed, over
+processes on several hosts.
+
+Each file is fitted whole by `fitbrdf.fit.fit` on one device, so its result does not depend
+on how many devices or processes share the batch: it is the one-device result, bit for bit
+(tests/test_batch.py, on CPU with XLA_FLAGS=--xla_force_host_platform_device_count=2 and with
+two processes).  Files are not stacked into one vmapped solve sharded across devices: a fit's
+stages and step counts differ from file to file, and vmapped, every file would run the
+slowest one's steps through both sides of every branch of the solver (the scout's note in
+solve.py measured that cost on three starts).
+
+Within a process, one worker thread per device (`devices`, default jax.local_devices()) takes
+the next file from a shared queue, reads it and fits it with its device as JAX's default
+device (`jax.default_device` holds per thread: the fit's arrays and programs go there).  JAX
+releases the GIL while a device computes, so the devices work at once and one worker's
+reading overlaps the others' fits.  On a CPU, JAX has
+one device unless XLA_FLAGS asks for more (`cpu_devices`); a fit keeps one core busy for most
+of its time, so one device per core is what fills a multi-core CPU.
+
+Across processes, after `jax.distributed.initialize`: process k of P takes files k, k + P,
+...; the outcomes are gathered to every process (`multihost_utils.process_allgather` of their
+JSON text), in input order, so that process 0 can write the table.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import jax
+import numpy as np
+
+from ..errors import FitbrdfError
+from ..io import read_samples
+from ..io.samples import Samples
+
+
+@dataclasses.dataclass
+class Outcome:
+    """One file of a batch: the fit's result dict (FitResult.to_dict()) or the error message."""
+
+    path: str
+    result: dict | None
+    error: str | None
+    device: str
+    process: int
+    time_s: float
+
+    @property
+    def converged(self) -> bool:
+        return self.result is not None and self.result["status"] == "successful"
+
+
+def cpu_devices_flag(count: int) -> str:
+    """The XLA flag that gives JAX `count` CPU devices; it must be in XLA_FLAGS before JAX
+    starts its CPU backend."""
+    return f"--xla_force_host_platform_device_count={int(count)}"
+
+
+def _fit_one(path: str, model, read, device, fit_options) -> Outcome:
+    from .solve import fit
+
+    start = time.perf_counter()
+    with jax.default_device(device):
+        try:
+            samples = read(path)
+            result = fit(samples, model, **fit_options).to_dict()
+        except FitbrdfError as exc:
+            return Outcome(path, None, str(exc), str(device), jax.process_index(), time.perf_counter() - start)
+        except OSError as exc:
+            return Outcome(path, None, f"{exc.filename or path}: {exc.strerror or exc}", str(device),
+                           jax.process_index(), time.perf_counter() - start)
+    return Outcome(path, result, None, str(device), jax.process_index(), time.perf_counter() - start)
+
+
+def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None,
+              read: Callable[[str], Samples] = read_samples,
+              on_done: Callable[[Outcome], None] | None = None, **fit_options) -> list[Outcome]:
+    """Fit `model` to every file of `paths`; one Outcome per file, in the order of `paths`,
+    on every process.  devices: this process's devices to use (default all local ones);
+    read: path -> Samples; on_done(outcome) is called from the worker threads as each of this
+    process's files ends; fit_options go to fitbrdf.fit.fit."""
+    paths = [str(p) for p in paths]
+    devices = list(devices) if devices is not None else jax.local_devices()
+    if not devices:
+        raise FitbrdfError("no device to fit on")
+    rank, n_processes = jax.process_index(), jax.process_count()
+    mine = list(range(rank, len(paths), n_processes))
+    work: queue.Queue[int] = queue.Queue()
+    for index in mine:
+        work.put(index)
+    outcomes: dict[int, Outcome] = {}
+    failures: list[BaseException] = []
+
+    def worker(device):
+        while not failures:
+            try:
+                index = work.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                outcome = _fit_one(paths[index], model, read, device, fit_options)
+            except BaseException as exc:  # a bug, not bad input: re-raised in the caller
+                failures.append(exc)
+                return
+            outcomes[index] = outcome
+            if on_done is not None:
+                on_done(outcome)
+
+    threads = [threading.Thread(target=worker, args=(device,), daemon=True) for device in devices[:max(len(mine), 1)]]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise failures[0]
+    if n_processes > 1:
+        outcomes = _gather(outcomes)
+    return [outcomes[index] for index in range(len(paths))]
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Output written to file descriptor 1 goes to 2 meanwhile: gloo, JAX's CPU collectives,
+    prints its connection messages on stdout, where they would corrupt `fitbrdf fit --json`."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _gather(local: dict[int, Outcome]) -> dict[int, Outcome]:
+    """Every process's outcomes, on every process."""
+    from jax.experimental import multihost_utils
+
+    # allow_nan: a result holds NaN where a quantity is undefined, and JSON carries it as NaN.
+    text = json.dumps([[index, dataclasses.asdict(outcome)] for index, outcome in local.items()]).encode()
+    with _stdout_to_stderr():
+        sizes = np.asarray(multihost_utils.process_allgather(np.array([len(text)], np.int64))).ravel()
+        padded = np.zeros(int(sizes.max()), np.uint8)
+        padded[:len(text)] = np.frombuffer(text, np.uint8)
+        gathered = np.asarray(multihost_utils.process_allgather(padded))
+    merged = {}
+    for size, row in zip(sizes, gathered.reshape(len(sizes), -1)):
+        for index, fields in json.loads(row[:int(size)].tobytes().decode()):
+            merged[int(index)] = Outcome(**fields)
+    return merged
