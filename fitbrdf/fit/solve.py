@@ -186,9 +186,7 @@ def _compiled_report(layout: Layout, metric_name: str):
 
     @jax.jit
     def report(u, problem):
-        """Every metric, and the Jacobian's J^T J, J^T r and J^T diag(r^2) J at u."""
-        f = layout.to_model(u).eval(problem.geometry)
-        errors = {name: jnp.sqrt(jnp.sum(_scaled_difference(f, problem, name) ** 2)) for name in METRICS}
+        """The minimised metric's error, and the Jacobian's J^T J, J^T r and J^T diag(r^2) J at u."""
         # Summed over blocks of samples: the whole Jacobian of a MERL file (3.3M residuals)
         # would be materialised with every intermediate of the model.
         size = problem.scale.shape[0]
@@ -204,27 +202,35 @@ def _compiled_report(layout: Layout, metric_name: str):
         derivative = jnp.concatenate([
             jax.vmap(jax.grad(e.physical))(jax.lax.dynamic_slice_in_dim(u, e.start, e.size))
             for e in layout.entries])
-        return {"errors": errors, "normal": normal.sum(0), "gradient": gradient.sum(0), "meat": meat.sum(0),
-                "derivative": derivative}
+        r = residuals(u, problem)
+        return {"loss": jnp.sqrt(jnp.sum(r * r)), "normal": normal.sum(0), "gradient": gradient.sum(0),
+                "meat": meat.sum(0), "derivative": derivative}
 
     return report
 
 
 @functools.lru_cache(maxsize=64)
 def _compiled_full_pass(layout: Layout, metric_name: str):
-    """One pass over every sample: the error under every metric and the gradient J^T r of the
-    minimised one, by reverse mode (about three model evaluations, where the Jacobian of the
-    report costs a forward pass per parameter)."""
+    """One pass over every sample: the minimised metric's error and its gradient J^T r, by
+    reverse mode (about three model evaluations, where the Jacobian of the report costs a
+    forward pass per parameter).  The other metrics wait for the final parameters
+    (`_errors`): on a MERL file they cost as much again."""
 
     @jax.jit
     def full_pass(u, problem):
         f, f_vjp = jax.vjp(lambda v: layout.to_model(v).eval(problem.geometry), u)
-        errors = {name: jnp.sqrt(jnp.sum(_scaled_difference(f, problem, name) ** 2)) for name in METRICS}
         r, r_vjp = jax.vjp(lambda g: _scaled_difference(g, problem, metric_name), f)
         (gradient,) = f_vjp(r_vjp(r)[0])
-        return {"errors": errors, "gradient": gradient}
+        return {"loss": jnp.sqrt(jnp.sum(r * r)), "gradient": gradient}
 
     return full_pass
+
+
+@jax.jit
+def _errors(model: LobeSum, problem: _Problem):
+    """Every metric's error, in one pass over the samples."""
+    f = model.eval(problem.geometry)
+    return {name: jnp.sqrt(jnp.sum(_scaled_difference(f, problem, name) ** 2)) for name in METRICS}
 
 
 class _SubsetCurvature:
@@ -245,14 +251,15 @@ class _SubsetCurvature:
     def stats(self, u):
         curvature = self.report(u, self.subset_problem)
         full = self.full_pass(u, self.full_problem)
-        return {"errors": full["errors"], "gradient": full["gradient"], "normal": curvature["normal"],
+        return {"loss": full["loss"], "gradient": full["gradient"], "normal": curvature["normal"],
                 "meat": self.meat_factor * curvature["meat"], "derivative": curvature["derivative"]}
 
 
-def _gauss_newton_steps(stats_at, u, loss_name: str, rtol: float, atol: float):
+def _gauss_newton_steps(stats_at, u, rtol: float, atol: float):
     """Gauss-Newton steps from u, each taken only if it lowers the loss, until the predicted
     decrease is below rtol of the loss (atol bounds the loss, an RMS, below which nothing is
-    left to gain).  stats_at(u) gives the errors, the gradient J^T r and the curvature J^T J.
+    left to gain).  stats_at(u) gives the loss (the minimised metric's error), the gradient J^T r
+and the curvature J^T J.
 
     Two uses.  The polish after a subset stage (stats from _SubsetCurvature): the subset
     optimum is within sampling error of the full one and so are the curvatures, so one step
@@ -265,7 +272,7 @@ def _gauss_newton_steps(stats_at, u, loss_name: str, rtol: float, atol: float):
     "max steps")."""
     stats = stats_at(u)
     for step in range(POLISH_MAX_STEPS):
-        sum_sq = float(stats["errors"][loss_name]) ** 2
+        sum_sq = float(stats["loss"]) ** 2
         gradient, normal = np.asarray(stats["gradient"]), np.asarray(stats["normal"])
         if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(normal))):
             return u, stats, step, "nonfinite"  # overflowed residuals: nothing to step on
@@ -274,7 +281,7 @@ def _gauss_newton_steps(stats_at, u, loss_name: str, rtol: float, atol: float):
             return u, stats, step, "converged"
         trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
         trial_stats = stats_at(trial)
-        if not float(trial_stats["errors"][loss_name]) ** 2 < sum_sq:
+        if not float(trial_stats["loss"]) ** 2 < sum_sq:
             return u, stats, step, "no decrease"
         u, stats = trial, trial_stats
     return u, stats, POLISH_MAX_STEPS, "max steps"
@@ -408,10 +415,10 @@ def fit(
             subset = dict(stage_data)["subset"]
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
                                          problems["subset"], stage.weight, subset.weight)
-            u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, metric.name, max(rtol, POLISH_RTOL),
+            u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL),
                                                        max(atol, POLISH_ATOL))
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
-            record.update(iterations=steps, loss_value=float(stats["errors"][metric.name]), solver="gauss-newton",
+            record.update(iterations=steps, loss_value=float(stats["loss"]), solver="gauss-newton",
                           curvature_samples=subset.n)
         else:
             u_new, result, steps, loss_value = compiled["solve"](u, problem)
@@ -420,10 +427,9 @@ def fit(
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
         if index == len(stage_data) - 1 and curvature is None and status == "successful":
-            u, stats, refine_steps, why = _gauss_newton_steps(lambda u_at: report(u_at, problem), u, metric.name,
-                                                              rtol, atol)
+            u, stats, refine_steps, why = _gauss_newton_steps(lambda u_at: report(u_at, problem), u, rtol, atol)
             record.update(refine_steps=refine_steps, refine_converged=why == "converged",
-                          loss_value=float(stats["errors"][metric.name]))
+                          loss_value=float(stats["loss"]))
         record.update(status=status, time_s=time.perf_counter() - t_stage)
         stages.append(record)
     timings["solve"] = time.perf_counter() - t0 - timings["prepare"]
@@ -465,9 +471,9 @@ def fit(
                              unconstrained_max_albedo=energy_record["max_albedo"])
     # The last stage always holds every sample.
     stats = stats or (curvature.stats(u) if curvature else report(u, problem))
+    errors = {k: float(v) for k, v in _errors(fitted, problem).items()}
     if stages[-1]["loss_value"] is None:
-        stages[-1]["loss_value"] = float(stats["errors"][metric.name])
-    errors = {k: float(v) for k, v in stats["errors"].items()}
+        stages[-1]["loss_value"] = errors[metric.name]
     if not np.isfinite(errors[metric.name]):
         stages[-1]["status"] = "nonfinite"
     derivative = np.asarray(stats["derivative"])
