@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result (a batch: its table rows) as JSON")
     p.add_argument("--devices", type=_positive_int, metavar="N",
                    help="a batch: fit N files at once, one per device (default: every device JAX has; on a "
-                   "CPU, N devices are made, one per core to use)")
+                   "CPU that is one, whose fits already use every core; N > 1 makes N CPU devices)")
     p.add_argument("--distributed", action="store_true",
                    help="a batch across processes (hosts): join them with jax.distributed, each fitting its "
                    "share of the files; process 0 prints and writes the table.  The coordinator, process "

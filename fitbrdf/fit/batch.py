@@ -14,8 +14,10 @@ the next file from a shared queue, reads it and fits it with its device as JAX's
 device (`jax.default_device` holds per thread: the fit's arrays and programs go there).  JAX
 releases the GIL while a device computes, so the devices work at once and one worker's
 reading overlaps the others' fits.  On a CPU, JAX has
-one device unless XLA_FLAGS asks for more (`cpu_devices`); a fit keeps one core busy for most
-of its time, so one device per core is what fills a multi-core CPU.
+one device unless XLA_FLAGS asks for more (`cpu_devices_flag`), and one is what to use: a fit
+already spreads its large operations over the cores, and on a 2-core machine two CPU devices
+ran 20 MERL files 0.89x as fast as one (benchmarks/batch_merl.py, docs/benchmarks.md).  More
+devices pay where they are separate accelerators, and processes where they are separate hosts.
 
 Across processes, after `jax.distributed.initialize`: process k of P takes files k, k + P,
 ...; the outcomes are gathered to every process (`multihost_utils.process_allgather` of their
