@@ -5,6 +5,11 @@ jit-compiled for the samples' valid pairs, run once to compile, then timed as th
 `repeats` calls, each waited for with `block_until_ready`, and divided by the number of
 pairs.  The geometry is computed inside each call, as a renderer pays it.  Fit time is the
 fit's wall time, JAX compilation included (what a user waits for).
+
+The model zoo is every registered lobe as the model a user fits for a material: the lobe
+alone where it has a diffuse term of its own (its class's `diffuse`: Lambert, Oren-Nayar,
+Disney), otherwise the lobe over a Lambert base, which holds the light a material scatters
+away from the lobe (on a bare metal the fit takes it to zero).
 """
 from __future__ import annotations
 
@@ -17,6 +22,29 @@ import numpy as np
 
 from .fit import FitResult, fit
 from .io import Samples
+from .models import LOBES, lobe_class
+
+
+def material_spec(lobe: str) -> str:
+    """The spec fitted for lobe `lobe` (a name or alias) in the zoo: 'ggx' -> 'ggx+lambert',
+    'disney' -> 'disney' (module notes)."""
+    cls = lobe_class(lobe)
+    name = next(n for n, c in LOBES.items() if c is cls)
+    return name if cls.diffuse else f"{name}+lambert"
+
+
+def zoo_specs() -> list[str]:
+    """Every registered lobe's material_spec, in registration order."""
+    return [material_spec(name) for name in LOBES]
+
+
+def pareto_front(costs, errors) -> list[int]:
+    """Indices of the points no other point beats: none has cost <= and error <= with one of
+    them strictly lower.  Sorted by cost."""
+    points = list(zip(costs, errors))
+    front = [i for i, (c, e) in enumerate(points)
+             if not any(c2 <= c and e2 <= e and (c2 < c or e2 < e) for c2, e2 in points)]
+    return sorted(front, key=lambda i: points[i])
 
 
 def parameter_count(model) -> int:

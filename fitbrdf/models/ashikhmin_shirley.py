@@ -104,6 +104,7 @@ class AshikhminShirleyDiffuse(AbstractLobe):
     bounds: ClassVar = {"rd": (0.0, 1.0), "rs": (0.0, 1.0)}
     per_channel: ClassVar = frozenset({"rd", "rs"})
     generic_start: ClassVar = {"rd": 0.5, "rs": 0.05}
+    diffuse: ClassVar = True
     energy_conserving: ClassVar = "everywhere (rd <= 1; albedo rd (1 - rs) (1 - (1 - cos_o / 2)^5))"
 
     def _eval(self, g):

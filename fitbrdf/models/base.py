@@ -48,6 +48,9 @@ class AbstractLobe(eqx.Module):
       independent_channels: channel c of f depends on channel c of the parameters only, so
                           that the shape parameters may be separate per channel (False where
                           the formula mixes channels, as Disney's tint does).
+      diffuse:            the lobe has a diffuse term of its own (light into every outgoing
+                          direction), so that a material needs no Lambert lobe beside it
+                          (fitbrdf.compare.material_spec).
     and implement `_eval`, the formula for shared shape parameters in the lobe's own frame.
     """
 
@@ -58,6 +61,7 @@ class AbstractLobe(eqx.Module):
     energy_conserving: ClassVar[str] = ""
     isotropic: ClassVar[bool] = True
     independent_channels: ClassVar[bool] = True
+    diffuse: ClassVar[bool] = False
 
     @abc.abstractmethod
     def _eval(self, geometry: LocalGeometry):

@@ -144,6 +144,7 @@ class Disney(AbstractLobe):
     isotropic: ClassVar = False
     # The specular and sheen tints divide base_color by its luminance, a sum over channels.
     independent_channels: ClassVar = False
+    diffuse: ClassVar = True
 
     def _eval(self, g):
         above = above_horizon(g)

@@ -17,6 +17,7 @@ class Lambert(AbstractLobe):
     per_channel: ClassVar = frozenset({"kd"})
     generic_start: ClassVar = {"kd": 0.3}
     energy_conserving: ClassVar = "everywhere (kd <= 1)"
+    diffuse: ClassVar = True
 
     def _eval(self, g):
         return _channels(self.kd, jnp.where(above_horizon(g), 1.0 / jnp.pi, 0.0))

@@ -65,6 +65,7 @@ class OrenNayar(AbstractLobe):
     bounds: ClassVar = {**_KD, "sigma": (0.0, 1.5)}
     per_channel: ClassVar = frozenset({"kd"})
     generic_start: ClassVar = {"kd": 0.5, "sigma": 0.3}
+    diffuse: ClassVar = True
 
     def _eval(self, g):
         above, cos_i, cos_o, _, _, dot_xy = _components(g)
@@ -97,6 +98,7 @@ class OrenNayarFull(AbstractLobe):
     bounds: ClassVar = {**_KD, "sigma": (0.0, 0.6)}
     per_channel: ClassVar = frozenset({"kd"})
     generic_start: ClassVar = {"kd": 0.5, "sigma": 0.3}
+    diffuse: ClassVar = True
 
     def _eval(self, g):
         above, cos_i, cos_o, sin_i, sin_o, dot_xy = _components(g)
