@@ -26,6 +26,8 @@ import time
 
 import numpy as np
 
+from fit_merl import timed_process
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REALDATA = os.path.join(os.path.dirname(ROOT), "shared", "realdata")
 
@@ -60,17 +62,11 @@ def timed_batch(paths: list[str], devices: int, model: str, table: str) -> tuple
     """(wall seconds, peak resident MiB, table rows) of one `fitbrdf fit` batch process."""
     env = dict(os.environ, FITBRDF_CACHE_DIR="")
     env.pop("XLA_FLAGS", None)
-    argv = [sys.executable, "-m", "fitbrdf", "fit", *paths, "--model", model, "--devices", str(devices),
-            "--table", table, "--force"]
-    t0 = time.perf_counter()
-    child = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(child.pid, 0)
-    wall = time.perf_counter() - t0
-    if os.waitstatus_to_exitcode(status) not in (0, 3):
-        raise SystemExit(f"fitbrdf fit failed: {child.stderr.read().decode()[-2000:]}")
+    wall, rss = timed_process([sys.executable, "-m", "fitbrdf", "fit", *paths, "--model", model, "--devices",
+                               str(devices), "--table", table, "--force"], env)
     with open(table, newline="") as handle:
         rows = list(csv.DictReader(handle))
-    return wall, usage.ru_maxrss / 1024.0, rows
+    return wall, rss, rows
 
 
 def main() -> None:
