@@ -69,16 +69,15 @@ def _fit_one(path: str, model, read, device, fit_options) -> Outcome:
     from .solve import fit
 
     start = time.perf_counter()
+    result = error = None
     with jax.default_device(device):
         try:
-            samples = read(path)
-            result = fit(samples, model, **fit_options).to_dict()
+            result = fit(read(path), model, **fit_options).to_dict()
         except FitbrdfError as exc:
-            return Outcome(path, None, str(exc), str(device), jax.process_index(), time.perf_counter() - start)
+            error = str(exc)
         except OSError as exc:
-            return Outcome(path, None, f"{exc.filename or path}: {exc.strerror or exc}", str(device),
-                           jax.process_index(), time.perf_counter() - start)
-    return Outcome(path, result, None, str(device), jax.process_index(), time.perf_counter() - start)
+            error = f"{exc.filename or path}: {exc.strerror or exc}"
+    return Outcome(path, result, error, str(device), jax.process_index(), time.perf_counter() - start)
 
 
 def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None,

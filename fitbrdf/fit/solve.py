@@ -196,14 +196,13 @@ def _compiled_report(layout: Layout, metric_name: str):
         def block_sums(block):
             jac = jax.jacfwd(residuals)(u, block)
             r = residuals(u, block)
-            return jac.T @ jac, jac.T @ r, (jac * (r * r)[:, None]).T @ jac
+            return jac.T @ jac, jac.T @ r, (jac * (r * r)[:, None]).T @ jac, r @ r
 
-        normal, gradient, meat = jax.lax.map(block_sums, blocked)
+        normal, gradient, meat, sum_sq = jax.lax.map(block_sums, blocked)
         derivative = jnp.concatenate([
             jax.vmap(jax.grad(e.physical))(jax.lax.dynamic_slice_in_dim(u, e.start, e.size))
             for e in layout.entries])
-        r = residuals(u, problem)
-        return {"loss": jnp.sqrt(jnp.sum(r * r)), "normal": normal.sum(0), "gradient": gradient.sum(0),
+        return {"loss": jnp.sqrt(sum_sq.sum()), "normal": normal.sum(0), "gradient": gradient.sum(0),
                 "meat": meat.sum(0), "derivative": derivative}
 
     return report
@@ -258,8 +257,8 @@ class _SubsetCurvature:
 def _gauss_newton_steps(stats_at, u, rtol: float, atol: float):
     """Gauss-Newton steps from u, each taken only if it lowers the loss, until the predicted
     decrease is below rtol of the loss (atol bounds the loss, an RMS, below which nothing is
-    left to gain).  stats_at(u) gives the loss (the minimised metric's error), the gradient J^T r
-and the curvature J^T J.
+    left to gain).  stats_at(u) gives the loss (the minimised metric's error), the gradient
+    J^T r and the curvature J^T J.
 
     Two uses.  The polish after a subset stage (stats from _SubsetCurvature): the subset
     optimum is within sampling error of the full one and so are the curvatures, so one step
