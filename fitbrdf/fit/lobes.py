@@ -63,7 +63,8 @@ def report(model: LobeSum, radiance, loss_without, loss_value: float) -> list[di
         for j in range(k):
             other = model.lobes[j]
             w_j = width(other)
-            if (type(other) is type(lobe) and w_k and w_j
+            # Of two coincident lobes one is redundant: none more when the other already is.
+            if (type(other) is type(lobe) and w_k and w_j and not out[j]["note"]
                     and max(w_k, w_j) / min(w_k, w_j) < COINCIDENT_RATIO):
                 entry["note"] = f"collapsed onto {model.labels[j]}: same width"
         out.append(entry)

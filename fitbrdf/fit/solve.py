@@ -26,7 +26,7 @@ from ..errors import DataError, FitbrdfError, UnknownNameError
 from ..geometry import LocalGeometry, local_geometry
 from ..io.samples import Samples
 from ..models import LobeSum, make_model
-from . import constraints, init, lobes, uncertainty
+from . import constraints, init, lm, lobes, uncertainty
 from .losses import METRICS, get_metric, residual_scale
 from .result import FitResult
 from .transforms import Layout
@@ -72,7 +72,9 @@ for _name in reversed(_STATUS_NAMES):
 
 
 def _status_name(result) -> str:
-    return _STATUS_BY_MESSAGE.get(optx.RESULTS[result], "failed")
+    if isinstance(result, optx.RESULTS):
+        return _STATUS_BY_MESSAGE.get(optx.RESULTS[result], "failed")
+    return lm.STATUS_NAMES[int(result)]
 
 
 def get_solver(name: str) -> str:
@@ -148,9 +150,18 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
             return data_residuals(u, problem)
         return jnp.concatenate([data_residuals(u, problem), constraints.penalty(layout.to_model(u))])
 
+    def penalty(u):
+        return constraints.penalty(layout.to_model(u))
+
+    def solve_lm(u0, problem):
+        u, status, steps, sum_sq = lm.solve(
+            lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
+            layout.bend, u0, max_steps, rtol, atol)
+        return u, status, steps, jnp.sqrt(sum_sq)
+
     solver = _make_solver(solver_name, rtol, atol)
 
-    def solve_one(u0, problem):
+    def solve_optimistix(u0, problem):
         # optimistix damps with lambda * I; solving for v = u / s, with s the inverse column
         # norms of the starting Jacobian, makes that damping act like Marquardt's
         # lambda * diag(J^T J).  In the valleys where ks, f0 and alpha trade off, as on
@@ -174,7 +185,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         return jnp.sum(r * r)
 
     return {
-        "solve": jax.jit(solve_one),
+        "solve": jax.jit(solve_lm if solver_name == "lm" else solve_optimistix),
         "losses": jax.jit(jax.vmap(loss, in_axes=(0, None))),
         "residuals": data_residuals,
     }
@@ -187,23 +198,16 @@ def _compiled_report(layout: Layout, metric_name: str):
     @jax.jit
     def report(u, problem):
         """The minimised metric's error, and the Jacobian's J^T J, J^T r and J^T diag(r^2) J at u."""
-        # Summed over blocks of samples: the whole Jacobian of a MERL file (3.3M residuals)
-        # would be materialised with every intermediate of the model.
-        size = problem.scale.shape[0]
-        n_blocks = 16 if size % 16 == 0 else 1
-        blocked = jax.tree.map(lambda a: a.reshape((n_blocks, size // n_blocks) + a.shape[1:]), problem)
-
         def block_sums(block):
-            jac = jax.jacfwd(residuals)(u, block)
-            r = residuals(u, block)
-            return jac.T @ jac, jac.T @ r, (jac * (r * r)[:, None]).T @ jac, r @ r
+            jac, r = jax.jacfwd(lambda v: (residuals(v, block),) * 2, has_aux=True)(u)
+            return {"sum_sq": r @ r, "normal": jac.T @ jac, "gradient": jac.T @ r,
+                    "meat": (jac * (r * r)[:, None]).T @ jac}
 
-        normal, gradient, meat, sum_sq = jax.lax.map(block_sums, blocked)
+        sums = lm.sum_over_blocks(block_sums, problem)
         derivative = jnp.concatenate([
             jax.vmap(jax.grad(e.physical))(jax.lax.dynamic_slice_in_dim(u, e.start, e.size))
             for e in layout.entries])
-        return {"loss": jnp.sqrt(sum_sq.sum()), "normal": normal.sum(0), "gradient": gradient.sum(0),
-                "meat": meat.sum(0), "derivative": derivative}
+        return {"loss": jnp.sqrt(sums.pop("sum_sq")), **sums, "derivative": derivative}
 
     return report
 
@@ -211,25 +215,31 @@ def _compiled_report(layout: Layout, metric_name: str):
 @functools.lru_cache(maxsize=64)
 def _compiled_full_pass(layout: Layout, metric_name: str):
     """One pass over every sample: the minimised metric's error and its gradient J^T r, by
-    reverse mode (about three model evaluations, where the Jacobian of the report costs a
-    forward pass per parameter).  The other metrics wait for the final parameters
-    (`_errors`): on a MERL file they cost as much again."""
+    reverse mode over blocks of samples (about three model evaluations, where the Jacobian of
+    the report costs a forward pass per parameter).  The other metrics wait for the final
+    parameters (`_errors`)."""
+    residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
 
     @jax.jit
     def full_pass(u, problem):
-        f, f_vjp = jax.vjp(lambda v: layout.to_model(v).eval(problem.geometry), u)
-        r, r_vjp = jax.vjp(lambda g: _scaled_difference(g, problem, metric_name), f)
-        (gradient,) = f_vjp(r_vjp(r)[0])
-        return {"loss": jnp.sqrt(jnp.sum(r * r)), "gradient": gradient}
+        def block_sums(block):
+            sum_sq, gradient = jax.value_and_grad(lambda v: 0.5 * jnp.sum(residuals(v, block) ** 2))(u)
+            return 2.0 * sum_sq, gradient
+
+        sum_sq, gradient = lm.sum_over_blocks(block_sums, problem)
+        return {"loss": jnp.sqrt(sum_sq), "gradient": gradient}
 
     return full_pass
 
 
 @jax.jit
 def _errors(model: LobeSum, problem: _Problem):
-    """Every metric's error, in one pass over the samples."""
-    f = model.eval(problem.geometry)
-    return {name: jnp.sqrt(jnp.sum(_scaled_difference(f, problem, name) ** 2)) for name in METRICS}
+    """Every metric's error, in one pass over the samples (in blocks)."""
+    def block_sums(block):
+        f = model.eval(block.geometry)
+        return {name: jnp.sum(_scaled_difference(f, block, name) ** 2) for name in METRICS}
+
+    return {name: jnp.sqrt(v) for name, v in lm.sum_over_blocks(block_sums, problem).items()}
 
 
 class _SubsetCurvature:

@@ -100,6 +100,21 @@ class Layout:
         """to_model compiled, for callers outside a jit (see compiled_to_unconstrained)."""
         return _compiled_method(self, "to_model")
 
+    def bend(self, u):
+        """Per element of u, x''(u) / x'(u) of its map to the physical value x: the Hessian of
+        a loss in u has, besides J^T J, the term (dloss/dx) x''(u) = (dloss/du) x''/x', which
+        Gauss-Newton leaves out.  Where x sits on a bound of the sine map, x'(u) = 0 and J^T J
+        has nothing in that direction, while this term is what holds the optimum there
+        (fitbrdf.fit.lm).  0 where x'(u) = 0 exactly.  Traceable."""
+        parts = []
+        for e in self.entries:
+            piece = jax.lax.dynamic_slice_in_dim(u, e.start, e.size)
+            first = jax.vmap(jax.grad(e.physical))(piece)
+            second = jax.vmap(jax.grad(jax.grad(e.physical)))(piece)
+            moving = first != 0
+            parts.append(jnp.where(moving, second / jnp.where(moving, first, 1.0), 0.0))
+        return jnp.concatenate(parts)
+
     def to_model(self, u) -> LobeSum:
         """Physical model from the unconstrained vector; jit-safe (no checks)."""
         values: dict[str, dict] = {label: {} for label in self.labels}

@@ -1,0 +1,128 @@
+"""Levenberg-Marquardt on normal equations summed over blocks of samples.
+
+A fit has a handful of parameters and up to millions of residuals, so each step needs only
+J^T J (P x P), J^T r and r.r; they are summed over blocks of samples small enough for the
+intermediates of the model and its forward-mode tangents to stay in cache (on a MERL file,
+blocks of 8,192 samples made the pass three times faster than one block), and the P x P
+system is solved in the scaled variables of Marquardt (1963) and MINPACK (Moré 1978):
+damping lambda * D^2 with D^2 the largest diag(J^T J) seen so far, so that every parameter is
+damped in its own units.  lambda follows Nielsen (1999): shrunk by max(1/3, 1 - (2 rho - 1)^3)
+after a step that lowers the loss, doubled (then quadrupled, ...) after one that does not.
+
+optimistix.LevenbergMarquardt damps with lambda * I and goes through its linear operator
+every step; on 65,536 samples of measured paint its steps cost 33 ms against 9 ms here, and it
+took 17 steps where this takes [see docs/fitting.md].  The other solvers (Gauss-Newton,
+dogleg, BFGS) stay optimistix's.
+
+The loop is one lax.while_loop: compiled once per (residual function, sample count), with no
+Python between steps.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+# Samples per block of the normal equations: a power of two, so that bucketed sample counts
+# (fitbrdf.fit.solve._bucket) of 128K and more divide into blocks of exactly this size.
+BLOCK = 8192
+LAMBDA_START = 1e-3
+# Past this the step is below rounding of every parameter: the loss cannot be lowered further.
+LAMBDA_MAX = 1e20
+# Eigenvalues of the scaled J^T J below this fraction of the largest are treated as zero:
+# a parameter without influence on the data (a lobe with ks = 0 has none in alpha) is not
+# moved by rounding noise.
+EIGEN_FLOOR = 1e-14
+
+STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonfinite")
+
+
+def _block_size(n: int) -> int:
+    size = n & -n  # the largest power of two dividing n
+    return min(size, BLOCK) if size >= 1024 else n
+
+
+def sum_over_blocks(per_block, problem):
+    """per_block(block) (a pytree of arrays) summed over blocks of the samples: every leaf of
+    problem has the samples on its first axis.  One block where the count has no power-of-two
+    divisor of 1024 or more."""
+    n = jax.tree.leaves(problem)[0].shape[0]
+    size = _block_size(n)
+    if size == n:
+        return per_block(problem)
+    blocks = jax.tree.map(lambda a: a.reshape((n // size, size) + a.shape[1:]), problem)
+    first = jax.tree.map(lambda a: a[0], blocks)
+    zero = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(per_block, first))
+
+    def add(total, block):
+        return jax.tree.map(jnp.add, total, per_block(block)), None
+
+    return jax.lax.scan(add, zero, blocks)[0]
+
+
+def normal_equations(residuals, u, problem, extra=None):
+    """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples;
+    extra(u), if given, adds a few residuals that depend on u alone (the energy penalty)."""
+    def one(block):
+        jac, r = jax.jacfwd(lambda v: (residuals(v, block),) * 2, has_aux=True)(u)
+        return r @ r, jac.T @ r, jac.T @ jac
+
+    sums = sum_over_blocks(one, problem)
+    if extra is not None:
+        jac, r = jax.jacfwd(lambda v: (extra(v),) * 2, has_aux=True)(u)
+        sums = jax.tree.map(jnp.add, sums, (r @ r, jac.T @ r, jac.T @ jac))
+    return sums
+
+
+def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
+    """Minimise r.r from u0, where normal_at(u) gives (r.r, J^T r, J^T J) and bend(u) the
+    second-order term of the parameter maps (fitbrdf.fit.transforms.Layout.bend): the step's
+    curvature is J^T J + diag(max(J^T r * bend(u), 0)).  Without it a parameter on the bound
+    of its sine map (f0 = 1 on measured paint) has no curvature, and Gauss-Newton steps of
+    thousands in it were refused one after another until the damping was so large that the
+    other parameters crawled (256 steps without converging, against 9 with it).
+
+    Stops when a step's predicted decrease of r.r is at most rtol r.r + atol^2 (atol bounds
+    the RMS-like loss sqrt(r.r) below which nothing is left to gain) and, if the step was
+    taken, its actual decrease too.  Returns (u, status index into STATUS_NAMES, steps, r.r).
+    Traceable; every step evaluates normal_at once, at the trial point.
+    """
+    tiny = atol * atol
+    sum_sq, gradient, normal = normal_at(u0)
+    finite = jnp.isfinite(sum_sq) & jnp.all(jnp.isfinite(gradient)) & jnp.all(jnp.isfinite(normal))
+    state = dict(u=u0, sum_sq=sum_sq, gradient=gradient, normal=normal, damping=jnp.asarray(LAMBDA_START, u0.dtype),
+                 growth=jnp.asarray(2.0, u0.dtype), scale2=jnp.diag(normal), steps=jnp.asarray(0),
+                 done=~finite | (sum_sq <= tiny), converged=finite & (sum_sq <= tiny))
+
+    def proceed(s):
+        return ~s["done"] & (s["steps"] < max_steps)
+
+    def step(s):
+        curvature = s["normal"] + jnp.diag(jnp.maximum(s["gradient"] * bend(s["u"]), 0.0))
+        scale2 = jnp.maximum(s["scale2"], jnp.diag(curvature))
+        scale = jnp.sqrt(jnp.maximum(scale2, EIGEN_FLOOR * jnp.max(scale2)))
+        scale = jnp.where(scale > 0, scale, 1.0)
+        eigenvalues, vectors = jnp.linalg.eigh(curvature / jnp.outer(scale, scale))
+        eigenvalues = jnp.where(eigenvalues > EIGEN_FLOOR * jnp.max(eigenvalues), eigenvalues, 0.0)
+        delta = -(vectors @ ((vectors.T @ (s["gradient"] / scale)) / (eigenvalues + s["damping"]))) / scale
+        # r.r's decrease under the quadratic model: -(2 J^T r . d + d^T curvature d).
+        predicted = -(2.0 * s["gradient"] @ delta + delta @ curvature @ delta)
+        trial = s["u"] + delta
+        sum_sq, gradient, normal = normal_at(trial)
+        finite = jnp.isfinite(sum_sq) & jnp.all(jnp.isfinite(gradient)) & jnp.all(jnp.isfinite(normal))
+        actual = s["sum_sq"] - sum_sq
+        accept = finite & (actual > 0)
+        ratio = actual / jnp.where(predicted > 0, predicted, 1.0)
+        damping = jnp.where(accept, s["damping"] * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3),
+                            s["damping"] * s["growth"])
+        bound = rtol * s["sum_sq"] + tiny
+        converged = (predicted <= bound) & (~accept | (actual <= bound))
+        converged |= ~accept & (damping > LAMBDA_MAX)
+        keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        return dict(u=keep(trial, s["u"]), sum_sq=keep(sum_sq, s["sum_sq"]), gradient=keep(gradient, s["gradient"]),
+                    normal=keep(normal, s["normal"]), damping=damping,
+                    growth=jnp.where(accept, 2.0, 2.0 * s["growth"]), scale2=scale2, steps=s["steps"] + 1,
+                    done=converged, converged=converged)
+
+    s = jax.lax.while_loop(proceed, step, state)
+    status = jnp.where(s["converged"], 0, jnp.where(jnp.isfinite(s["sum_sq"]), 1, 2))
+    return s["u"], status, s["steps"], s["sum_sq"]
