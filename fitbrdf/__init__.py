@@ -2,6 +2,10 @@
 
 The public API, flat: read samples, make a model, fit it, look at the result.
 """
+from .xla_flags import add_cpu_flags
+
+add_cpu_flags()  # before anything starts JAX's CPU backend (fitbrdf.xla_flags)
+
 from .albedo import (
     albedo_curve,
     bihemispherical_albedo,

@@ -18,9 +18,7 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from ..errors import DataError, FitbrdfError, UnknownNameError
 from ..geometry import LocalGeometry, local_geometry
@@ -64,17 +62,15 @@ def _bucket(n: int) -> int:
     return -(-n // step) * step
 
 
-# By message, which reads the result's index without the eager comparisons (30 ms each) of ==.
-_STATUS_BY_MESSAGE = {}
-for _name in reversed(_STATUS_NAMES):
-    if hasattr(optx.RESULTS, _name):
-        _STATUS_BY_MESSAGE[optx.RESULTS[getattr(optx.RESULTS, _name)]] = _name
-
-
 def _status_name(result) -> str:
-    if isinstance(result, optx.RESULTS):
-        return _STATUS_BY_MESSAGE.get(optx.RESULTS[result], "failed")
-    return lm.STATUS_NAMES[int(result)]
+    if isinstance(result, jax.Array):
+        return lm.STATUS_NAMES[int(result)]
+    import optimistix as optx
+
+    # By message, which reads the result's index without the eager comparisons (30 ms each) of ==.
+    by_message = {optx.RESULTS[getattr(optx.RESULTS, name)]: name
+                  for name in reversed(_STATUS_NAMES) if hasattr(optx.RESULTS, name)}
+    return by_message.get(optx.RESULTS[result], "failed")
 
 
 def get_solver(name: str) -> str:
@@ -95,16 +91,49 @@ class _Problem(eqx.Module):
     scale: jnp.ndarray  # residual scale per sample, 0 on padding
 
 
-def _problem(samples: Samples, dtype, metric_name: str) -> _Problem:
-    n = samples.n
-    pad = _bucket(n) - n
+class _Selection:
+    """The samples a fit uses, as indices into the (weighted) samples, uncopied: selecting a
+    MERL file's valid bins copied 90 MB that only the problem on every sample reads, once."""
 
-    def padded(a):
-        return np.concatenate([a, np.broadcast_to(a[:1], (pad,) + a.shape[1:])]) if pad else a
+    def __init__(self, samples: Samples, index: np.ndarray):
+        self.samples, self.index = samples, index
+        self.n, self.n_channels = index.size, samples.n_channels
+        self.weight = samples.weight[index]
 
-    weight = np.concatenate([samples.weight, np.zeros(pad)])
-    arrays = [jnp.asarray(a, dtype) for a in (padded(samples.wi), padded(samples.wo), padded(samples.value), weight)]
-    return _build_problem(*arrays, metric_name)
+    def materialise(self) -> Samples:
+        return self.samples.select(self.index)
+
+    def stratified(self, size: int, seed: int) -> Samples:
+        if size >= self.n:
+            return self.materialise()
+        picks, block_weight = _strata(self.weight, size, seed)
+        return self.samples.select(self.index[picks]).with_weight(block_weight)
+
+
+def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
+    """a[rows] as dtype in a new 64-byte-aligned buffer, which JAX on the CPU takes without a
+    copy (0.1 ms, against 26 ms for a MERL file's 35 MB in numpy's 16-byte alignment)."""
+    dtype = np.dtype(dtype)
+    shape = (rows.size,) + a.shape[1:]
+    count = int(np.prod(shape, dtype=int))
+    raw = np.empty(count * dtype.itemsize + 64, np.uint8)
+    offset = -raw.ctypes.data % 64
+    out = raw[offset:offset + count * dtype.itemsize].view(dtype).reshape(shape)
+    if a.dtype == dtype:
+        np.take(a, rows, axis=0, out=out)
+    else:
+        out[...] = a[rows]
+    return out
+
+
+def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
+    samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
+    n = rows.size
+    rows = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
+    weight = _aligned_rows(samples.weight, rows, dtype)
+    weight[n:] = 0.0
+    arrays = [_aligned_rows(a, rows, dtype) for a in (samples.wi, samples.wo, samples.value)] + [weight]
+    return _build_problem(*(jax.device_put(a) for a in arrays), metric_name)
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -127,11 +156,13 @@ def _scaled_difference(f, problem: _Problem, metric_name: str):
 
 
 def _make_solver(name: str, rtol: float, atol: float):
+    # Imported here: only the optimistix solvers need it (0.2 s of every process's start).
+    import lineax as lx
+    import optimistix as optx
+
     # Normal equations with Cholesky: the parameter count is small, so J^T J (P x P) is cheap
     # to factor, where the default QR of the tall J costs time per residual.
     linear = lx.Normal(lx.Cholesky())
-    if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=linear)
     if name == "gauss-newton":
         return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=linear)
     if name == "dogleg":
@@ -145,13 +176,13 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
     def data_residuals(u, problem):
         return _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name).ravel()
 
+    def penalty(u):
+        return constraints.penalty(layout.to_model(u))
+
     def residuals(u, problem):
         if not energy:
             return data_residuals(u, problem)
-        return jnp.concatenate([data_residuals(u, problem), constraints.penalty(layout.to_model(u))])
-
-    def penalty(u):
-        return constraints.penalty(layout.to_model(u))
+        return jnp.concatenate([data_residuals(u, problem), penalty(u)])
 
     def solve_lm(u0, problem):
         u, status, steps, sum_sq = lm.solve(
@@ -159,9 +190,10 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
             layout.bend, u0, max_steps, rtol, atol)
         return u, status, steps, jnp.sqrt(sum_sq)
 
-    solver = _make_solver(solver_name, rtol, atol)
-
     def solve_optimistix(u0, problem):
+        import optimistix as optx
+
+        solver = _make_solver(solver_name, rtol, atol)
         # optimistix damps with lambda * I; solving for v = u / s, with s the inverse column
         # norms of the starting Jacobian, makes that damping act like Marquardt's
         # lambda * diag(J^T J).  In the valleys where ks, f0 and alpha trade off, as on
@@ -303,18 +335,21 @@ def stratified_subset(samples: Samples, size: int, seed: int = 0) -> Samples:
     the measurement domain and every region keeps its share of samples.  Weights are scaled by
     the block sizes so that weighted sums still estimate the same integrals.
     """
-    n = samples.n
-    if size >= n:
+    if size >= samples.n:
         return samples
-    edges = np.linspace(0, n, size + 1).astype(np.int64)
+    picks, block_weight = _strata(samples.weight, size, seed)
+    return samples.select(picks).with_weight(block_weight)
+
+
+def _strata(weight: np.ndarray, size: int, seed: int):
+    """(one random index in each of `size` consecutive blocks of the samples, each block's weight)."""
+    edges = np.linspace(0, weight.size, size + 1).astype(np.int64)
     rng = np.random.default_rng(seed)
     picks = edges[:-1] + (rng.random(size) * np.diff(edges)).astype(np.int64)
-    subset = samples.select(picks)
-    block_weight = np.add.reduceat(samples.weight, edges[:-1])
-    return subset.with_weight(block_weight)
+    return picks, np.add.reduceat(weight, edges[:-1])
 
 
-def _prepare_data(samples: Samples, weights, cut_angle) -> Samples:
+def _prepare_data(samples: Samples, weights, cut_angle) -> _Selection:
     samples.check()
     if weights is not None:
         weights = np.asarray(weights, dtype=float)
@@ -324,15 +359,14 @@ def _prepare_data(samples: Samples, weights, cut_angle) -> Samples:
         if not np.all(np.isfinite(weights)) or np.any(weights < 0):
             raise DataError(f"{samples.source or 'samples'}: weights must be finite and >= 0")
         samples = samples.with_weight(samples.weight * weights)
-    # One selection: each copies every array of a MERL file (90 MB).
     keep = samples.valid & (samples.weight > 0)
     if cut_angle is not None:
         cos_cut = np.cos(np.radians(float(cut_angle)))
         keep &= (samples.wi[:, 2] >= cos_cut) & (samples.wo[:, 2] >= cos_cut)
-    data = samples.select(keep)
-    if data.n == 0:
+    index = np.flatnonzero(keep)
+    if index.size == 0:
         raise FitbrdfError(f"{samples.source or 'samples'}: no valid sample with positive weight")
-    return data
+    return _Selection(samples, index)
 
 
 def _stage_tolerances(name: str, last: bool, max_steps: int, rtol: float, atol: float):
@@ -387,12 +421,13 @@ def fit(
     layout = Layout.of(start)
     dtype = jnp.result_type(float)
 
-    stage_data = [("scout", stratified_subset(data, SCOUT_SIZE, seed))]
+    stage_data = [("scout", data.stratified(SCOUT_SIZE, seed))]
     if subset_size is not None and data.n > 2 * subset_size:
-        stage_data.append(("subset", stratified_subset(data, subset_size, seed)))
+        stage_data.append(("subset", data.stratified(subset_size, seed)))
     if data.n > stage_data[-1][1].n:
         stage_data.append(("polish", data))
-    features = init.estimate_features(stage_data[1][1] if len(stage_data) > 1 else data)
+    features = init.estimate_features(
+        stage_data[1][1] if len(stage_data) > 2 else data.materialise() if len(stage_data) > 1 else stage_data[0][1])
     timings = {"prepare": time.perf_counter() - t0}
 
     stages, u, stats = [], None, None
