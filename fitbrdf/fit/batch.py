@@ -11,9 +11,9 @@ solve.py measured that cost on three starts).
 
 Within a process, one worker thread per device (`devices`, default jax.local_devices()) takes
 the next file from a shared queue, reads it and fits it with its device as JAX's default
-device (`jax.default_device` holds per thread: the fit's arrays and programs go there).  JAX
-releases the GIL while a device computes, so the devices work at once and one worker's
-reading overlaps the others' fits.  On a CPU, JAX has
+device (`jax.default_device` holds per thread: the fit's arrays and programs go there), while
+a reader thread of its own reads the file after it.  JAX releases the GIL while a device
+computes, so the devices work at once and reading overlaps fitting.  On a CPU, JAX has
 one device unless XLA_FLAGS asks for more (`cpu_devices_flag`), and one is what to use: a fit
 already spreads its large operations over the cores, and on a 2-core machine two CPU devices
 ran 20 MERL files 0.89x as fast as one (benchmarks/batch_merl.py, docs/benchmarks.md).  More
@@ -34,6 +34,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -65,14 +66,16 @@ def cpu_devices_flag(count: int) -> str:
     return f"--xla_force_host_platform_device_count={int(count)}"
 
 
-def _fit_one(path: str, model, read, device, fit_options) -> Outcome:
+def _fit_one(path: str, model, reading: Future, device, fit_options) -> Outcome:
+    """Fit the file whose reading (a Future of its Samples) was started ahead; time_s counts
+    from when this file's turn came, so it includes any wait for the reading to end."""
     from .solve import fit
 
     start = time.perf_counter()
     result = error = None
     with jax.default_device(device):
         try:
-            result = fit(read(path), model, **fit_options).to_dict()
+            result = fit(reading.result(), model, **fit_options).to_dict()
         except FitbrdfError as exc:
             error = str(exc)
         except OSError as exc:
@@ -100,19 +103,29 @@ def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None,
     failures: list[BaseException] = []
 
     def worker(device):
-        while not failures:
-            try:
-                index = work.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                outcome = _fit_one(paths[index], model, read, device, fit_options)
-            except BaseException as exc:  # a bug, not bad input: re-raised in the caller
-                failures.append(exc)
-                return
-            outcomes[index] = outcome
-            if on_done is not None:
-                on_done(outcome)
+        # Each worker reads its next file while it fits the current one: reading and checking
+        # a MERL file takes about a fifth of a warm fit's time, and numpy's file reads and
+        # copies release the GIL.
+        with ThreadPoolExecutor(max_workers=1) as reader:
+            def read_next():
+                try:
+                    index = work.get_nowait()
+                except queue.Empty:
+                    return None
+                return index, reader.submit(read, paths[index])
+
+            pending = read_next()
+            while pending is not None and not failures:
+                index, reading = pending
+                pending = read_next()
+                try:
+                    outcome = _fit_one(paths[index], model, reading, device, fit_options)
+                except BaseException as exc:  # a bug, not bad input: re-raised in the caller
+                    failures.append(exc)
+                    return
+                outcomes[index] = outcome
+                if on_done is not None:
+                    on_done(outcome)
 
     threads = [threading.Thread(target=worker, args=(device,), daemon=True) for device in devices[:max(len(mine), 1)]]
     for thread in threads:

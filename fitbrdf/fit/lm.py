@@ -11,7 +11,7 @@ after a step that lowers the loss, doubled (then quadrupled, ...) after one that
 
 optimistix.LevenbergMarquardt damps with lambda * I and goes through its linear operator
 every step; on 65,536 samples of measured paint its steps cost 33 ms against 9 ms here, and it
-took 17 steps where this takes [see docs/fitting.md].  The other solvers (Gauss-Newton,
+took 17 steps where this takes 5 (docs/fitting.md, Solvers).  The other solvers (Gauss-Newton,
 dogleg, BFGS) stay optimistix's.
 
 The loop is one lax.while_loop: compiled once per (residual function, sample count), with no

@@ -132,18 +132,21 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
     rows = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
     weight = _aligned_rows(samples.weight, rows, dtype)
     weight[n:] = 0.0
-    arrays = [_aligned_rows(a, rows, dtype) for a in (samples.wi, samples.wo, samples.value)] + [weight]
-    return _build_problem(*(jax.device_put(a) for a in arrays), metric_name)
+    wi, wo, value = (jax.device_put(_aligned_rows(a, rows, dtype)) for a in (samples.wi, samples.wo, samples.value))
+    geometry, prepared, scale = _derived(wi, wo, value, jax.device_put(weight), metric_name)
+    # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
+    return _Problem(geometry._replace(wi=wi, wo=wo), value, prepared, scale)
 
 
 @functools.partial(jax.jit, static_argnums=4)
-def _build_problem(wi, wo, value, weight, metric_name: str) -> _Problem:
-    # One compiled pass over the samples (eager, the geometry of a MERL file took a second).
-    # Only the minimised metric's data are kept: preparing all four wrote 200 MB more per
-    # MERL file, which took longer than preparing the other three in the one pass that uses them.
+def _derived(wi, wo, value, weight, metric_name: str):
+    """The geometry (but wi and wo), the prepared data and the residual scale, in one compiled
+    pass over the samples (eager, the geometry of a MERL file took a second).  Only the
+    minimised metric's data are prepared: preparing all four wrote 200 MB more per MERL file,
+    which took longer than preparing the other three in the one pass that uses them."""
     geometry = local_geometry(wi, wo)
     prepared = {metric_name: METRICS[metric_name].prepare(value, geometry.cos_i)}
-    return _Problem(geometry, value, prepared, residual_scale(weight, value.shape[1]))
+    return geometry._replace(wi=None, wo=None), prepared, residual_scale(weight, value.shape[1])
 
 
 def _scaled_difference(f, problem: _Problem, metric_name: str):
