@@ -4,8 +4,8 @@ No single parameterisation keeps a sum of lobes below 1 (each lobe's own bounds 
 up), so the constraint is enforced in three steps:
 
 1. every fit measures its largest directional albedo on an angle grid (`max_albedo`);
-2. if that exceeds 1, the fit is solved again on the scout's (or subset's) samples, from its
-   optimum and for a few dozen steps, with penalty residuals
+2. if that exceeds 1, the fit is solved again on the scout's samples, from its optimum scaled
+   onto the bound (as in step 3) and for a few dozen steps, with penalty residuals
    ENERGY_WEIGHT * softplus(SHARPNESS (rho(theta_k) - 1)) / SHARPNESS at every grid angle and
    channel, rho from the albedo quadrature at a fixed order (differentiable in the
    parameters).  Smooth, and one residual per angle: with max(0, max_k rho - 1), whose

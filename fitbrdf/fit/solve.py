@@ -47,9 +47,10 @@ EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # starts within sampling error of its optimum; it stops at this looser tolerance, which kept
 # the fast and default presets' loss within 1e-7 of the exact preset's on measured paint.
 POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-6, 1e-8, 5
-# The energy stage re-solves on the scout's (or subset's) samples with penalty residuals and
-# then scales the result onto the bound: it needs the constrained basin, not its last digit.
-# Where the data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
+# The energy stage re-solves on the scout's samples with penalty residuals, from the fit
+# scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
+# the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
+# data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
 # constrained optimum is far away and LM walks slowly along the bound; 64 steps cap that.
 ENERGY_MAX_STEPS = 64
 
@@ -488,17 +489,22 @@ def fit(
         ordered = layout.compiled_to_unconstrained(fitted)
         if not np.array_equal(np.asarray(ordered), np.asarray(u)):
             u, stats = ordered, None
-    # The largest sample set short of all of them (the subset's, else the scout's): the energy
-    # stage and the lobe report need the shape of the data, not every sample.
-    reduced_name = stage_data[1][0] if len(stage_data) > 2 else stage_data[0][0]
-    reduced_data, reduced_problem = dict(stage_data)[reduced_name], problems[reduced_name]
+    # The largest sample set short of all of them (the subset's, else the scout's): the lobe
+    # report needs the shape of the data, not every sample.
+    reduced_problem = problems[stage_data[1][0] if len(stage_data) > 2 else stage_data[0][0]]
     rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
     energy_record = {"max_albedo": rho.tolist(), "theta_deg": np.degrees(theta_at).tolist(), "constrained": False}
     if energy and rho.max() > 1.0 + constraints.SLACK:
         t_energy = time.perf_counter()
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
                              max(atol, EARLY_ATOL), energy=True)
-        u_new, result, steps, _ = compiled["solve"](u, reduced_problem)
+        # From the fit scaled onto the bound: from the unconstrained optimum the first step
+        # overshot far inside and the penalty solve crawled back along the bound, unconverged
+        # after 64 steps; from the bound it converges in 23-49 steps, at a lower loss (measured
+        # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
+        entries = init._scale_entries(fitted, problems["scout"].geometry)
+        u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
+        u_new, result, steps, _ = compiled["solve"](u, problems["scout"])
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
@@ -510,7 +516,7 @@ def fit(
         stats = None
         # The fit's status stays the data solve's: the scaling meets the bound whatever the
         # penalty solve did, whose own status says how close to the constrained optimum it came.
-        stages.append({"stage": "energy", "samples": reduced_data.n, "iterations": int(steps),
+        stages.append({"stage": "energy", "samples": stage_data[0][1].n, "iterations": int(steps),
                        "status": "nonfinite" if penalty_status == "nonfinite" else status,
                        "penalty_status": penalty_status, "loss_value": None,
                        "time_s": time.perf_counter() - t_energy})
