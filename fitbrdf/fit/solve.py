@@ -537,8 +537,8 @@ def fit(
     if curvature is not None and cov is not None:
         spread["method"] += (f"; J^T J and J^T diag(r^2) J from the {subset.n}-sample stratified subset, "
                              "as estimates of every sample's")
-    radiance, loss_without = (np.asarray(v) for v in _lobe_terms(fitted, reduced_problem, metric.name))
-    lobe_report = lobes.report(fitted, radiance, loss_without, float(_loss_of(fitted, reduced_problem, metric.name)))
+    radiance, loss_without, loss_with = (np.asarray(v) for v in _lobe_terms(fitted, reduced_problem, metric.name))
+    lobe_report = lobes.report(fitted, radiance, loss_without, float(loss_with))
     timings["report"] = time.perf_counter() - t_report
     return FitResult(
         model=fitted,
@@ -569,14 +569,10 @@ _max_albedo = jax.jit(constraints.max_albedo)
 
 
 @functools.partial(jax.jit, static_argnums=2)
-def _loss_of(model: LobeSum, problem: _Problem, metric_name: str):
-    return jnp.sqrt(jnp.sum(_scaled_difference(model.eval(problem.geometry), problem, metric_name) ** 2))
-
-
-@functools.partial(jax.jit, static_argnums=2)
 def _lobe_terms(model: LobeSum, problem: _Problem, metric_name: str):
     """Per lobe, its reflected radiance under the sample measure (the squared residual scale
-    is proportional to it, zero on padding) and the metric's error of the model without it."""
+    is proportional to it, zero on padding) and the metric's error of the model without it;
+    and the error with every lobe."""
     per_lobe = [lobe.eval(problem.geometry) for lobe in model.lobes]
     cos_weight = (problem.scale**2 * problem.geometry.cos_i)[:, None]
     radiance = jnp.stack([jnp.sum(cos_weight * f) for f in per_lobe])
@@ -585,4 +581,5 @@ def _lobe_terms(model: LobeSum, problem: _Problem, metric_name: str):
         others = [f for j, f in enumerate(per_lobe) if j != k] or [jnp.zeros_like(per_lobe[0])]
         difference = _scaled_difference(functools.reduce(jnp.add, others), problem, metric_name)
         loss_without.append(jnp.sqrt(jnp.sum(difference**2)))
-    return radiance, jnp.stack(loss_without)
+    with_all = _scaled_difference(functools.reduce(jnp.add, per_lobe), problem, metric_name)
+    return radiance, jnp.stack(loss_without), jnp.sqrt(jnp.sum(with_all**2))
