@@ -83,8 +83,8 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
 
     Stops when a step's predicted decrease of r.r is at most rtol r.r + atol^2 (atol bounds
     the RMS-like loss sqrt(r.r) below which nothing is left to gain) and, if the step was
-    taken, its actual decrease too.  Returns (u, status index into STATUS_NAMES, steps, r.r).
-    Traceable; every step evaluates normal_at once, at the trial point.
+    taken, its actual decrease too.  Returns (u, status index into STATUS_NAMES, steps, r.r,
+    J^T J at u).  Traceable; every step evaluates normal_at once, at the trial point.
     """
     tiny = atol * atol
     sum_sq, gradient, normal = normal_at(u0)
@@ -125,4 +125,4 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
 
     s = jax.lax.while_loop(proceed, step, state)
     status = jnp.where(s["converged"], 0, jnp.where(jnp.isfinite(s["sum_sq"]), 1, 2))
-    return s["u"], status, s["steps"], s["sum_sq"]
+    return s["u"], status, s["steps"], s["sum_sq"], s["normal"]

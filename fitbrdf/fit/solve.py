@@ -189,10 +189,11 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         return jnp.concatenate([data_residuals(u, problem), penalty(u)])
 
     def solve_lm(u0, problem):
-        u, status, steps, sum_sq = lm.solve(
+        """(u, status, steps, loss, J^T J at u); the optimistix solvers give NaN for J^T J."""
+        u, status, steps, sum_sq, normal = lm.solve(
             lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
             layout.bend, u0, max_steps, rtol, atol)
-        return u, status, steps, jnp.sqrt(sum_sq)
+        return u, status, steps, jnp.sqrt(sum_sq), normal
 
     def solve_optimistix(u0, problem):
         import optimistix as optx
@@ -214,7 +215,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
             sol = optx.least_squares(scaled, solver, u0 / scale, args=problem, max_steps=max_steps, throw=False)
         u = scale * sol.value
         r = residuals(u, problem)
-        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r))
+        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r)), jnp.full((u.size,) * 2, jnp.nan)
 
     def loss(u, problem):
         r = residuals(u, problem)
@@ -288,16 +289,28 @@ class _SubsetCurvature:
     the subset's is rescaled by sum(w^2) over all samples / sum(W^2) over the subset's.
     """
 
-    def __init__(self, report, full_pass, full_problem, subset_problem, full_weight, subset_weight):
+    def __init__(self, report, full_pass, full_problem, subset_problem, full_weight, subset_weight,
+                 start=None, start_normal=None):
         self.report, self.full_pass = report, full_pass
         self.full_problem, self.subset_problem = full_problem, subset_problem
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
+        # The subset solve ends with J^T J at its optimum, where the polish starts.
+        known = start_normal is not None and np.all(np.isfinite(np.asarray(start_normal)))
+        self.start, self.start_normal = (start, start_normal) if known else (None, None)
 
     def stats(self, u):
-        curvature = self.report(u, self.subset_problem)
+        """The full set's loss and gradient, and the subset's J^T J (with J^T diag(r^2) J and
+        the maps' derivatives, unless u is the start, whose J^T J is known)."""
         full = self.full_pass(u, self.full_problem)
-        return {"loss": full["loss"], "gradient": full["gradient"], "normal": curvature["normal"],
-                "meat": self.meat_factor * curvature["meat"], "derivative": curvature["derivative"]}
+        if u is self.start:
+            return {"loss": full["loss"], "gradient": full["gradient"], "normal": self.start_normal}
+        return {"loss": full["loss"], "gradient": full["gradient"], **self.uncertainty(u)}
+
+    def uncertainty(self, u):
+        """What the standard errors need at u: J^T J, J^T diag(r^2) J and the maps' derivatives."""
+        curvature = self.report(u, self.subset_problem)
+        return {"normal": curvature["normal"], "meat": self.meat_factor * curvature["meat"],
+                "derivative": curvature["derivative"]}
 
 
 def _gauss_newton_steps(stats_at, u, rtol: float, atol: float):
@@ -453,8 +466,8 @@ def fit(
             # starts on real paint).
             solved = [compiled["solve"](jnp.asarray(u0, dtype), problem) for u0 in chosen]
             losses = np.array([float(loss) if np.all(np.isfinite(np.asarray(u_k))) else np.inf
-                               for u_k, _, _, loss in solved])
-            steps = [int(k) for _, _, k, _ in solved]
+                               for u_k, _, _, loss, _ in solved])
+            steps = [int(k) for _, _, k, _, _ in solved]
             best = int(np.argmin(losses))
             u, status = _finite_or(solved[best][0], jnp.asarray(chosen[0], dtype), _status_name(solved[best][1]))
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
@@ -462,15 +475,16 @@ def fit(
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
-                                         problems["subset"], stage.weight, subset.weight)
+                                         problems["subset"], stage.weight, subset.weight, *last_solve)
             u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL),
                                                        max(atol, POLISH_ATOL))
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
             record.update(iterations=steps, loss_value=float(stats["loss"]), solver="gauss-newton",
                           curvature_samples=subset.n)
         else:
-            u_new, result, steps, loss_value = compiled["solve"](u, problem)
+            u_new, result, steps, loss_value, normal = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
+            last_solve = (u, normal) if u is u_new else ()
             record.update(iterations=int(steps), loss_value=float(loss_value))
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
@@ -504,7 +518,7 @@ def fit(
         # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
         entries = init._scale_entries(fitted, problems["scout"].geometry)
         u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
-        u_new, result, steps, _ = compiled["solve"](u, problems["scout"])
+        u_new, result, steps, _, _ = compiled["solve"](u, problems["scout"])
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
@@ -523,7 +537,8 @@ def fit(
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
     # The last stage always holds every sample.
-    stats = stats or (curvature.stats(u) if curvature else report(u, problem))
+    if stats is None or "meat" not in stats:
+        stats = curvature.uncertainty(u) if curvature else report(u, problem)
     errors = {k: float(v) for k, v in _errors(fitted, problem).items()}
     if stages[-1]["loss_value"] is None:
         stages[-1]["loss_value"] = errors[metric.name]
