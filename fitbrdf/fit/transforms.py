@@ -106,14 +106,8 @@ class Layout:
         Gauss-Newton leaves out.  Where x sits on a bound of the sine map, x'(u) = 0 and J^T J
         has nothing in that direction, while this term is what holds the optimum there
         (fitbrdf.fit.lm).  0 where x'(u) = 0 exactly.  Traceable."""
-        parts = []
-        for e in self.entries:
-            piece = jax.lax.dynamic_slice_in_dim(u, e.start, e.size)
-            first = jax.vmap(jax.grad(e.physical))(piece)
-            second = jax.vmap(jax.grad(jax.grad(e.physical)))(piece)
-            moving = first != 0
-            parts.append(jnp.where(moving, second / jnp.where(moving, first, 1.0), 0.0))
-        return jnp.concatenate(parts)
+        return jnp.concatenate([_bend(jax.lax.dynamic_slice_in_dim(u, e.start, e.size), e.lower, e.upper)
+                                for e in self.entries])
 
     def to_model(self, u) -> LobeSum:
         """Physical model from the unconstrained vector; jit-safe (no checks)."""
@@ -141,6 +135,19 @@ def _forward(u, lo, hi):
     if hi is not None:
         return hi - jnp.exp(u)
     return u
+
+
+def _bend(u, lo, hi):
+    """x''(u) / x'(u) of _forward, in closed form (autodiff's second derivatives cost a tenth
+    of a second of tracing in every solver that uses it)."""
+    if lo is None or hi is None:
+        return jnp.full_like(u, 0.0 if lo is None and hi is None else 1.0)  # lo + e^u, hi - e^u
+    cos, sin = jnp.cos(u), jnp.sin(u)
+    moving = cos != 0
+    minus_tan = jnp.where(moving, -sin / jnp.where(moving, cos, 1.0), 0.0)  # the sine map's
+    if is_scale_parameter((lo, hi)):  # x = exp(s(u)), s the sine map onto [log lo, log hi]
+        return jnp.where(moving, 0.5 * (np.log(hi) - np.log(lo)) * cos + minus_tan, 0.0)
+    return minus_tan
 
 
 def _inverse(x, lo, hi):
