@@ -193,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=_positive_int, metavar="N",
                    help="a batch: fit N files at once, one per device (default: every device JAX has; on a "
                    "CPU that is one, whose fits already use every core; N > 1 makes N CPU devices)")
+    p.add_argument("--workers", type=_positive_int, metavar="N",
+                   help="a batch: fits at once on each device (default 2 on a CPU, where a second fit fills the "
+                   "cores that one leaves idle, 1 on an accelerator)")
     p.add_argument("--distributed", action="store_true",
                    help="a batch across processes (hosts): join them with jax.distributed, each fitting its "
                    "share of the files; process 0 prints and writes the table.  The coordinator, process "
@@ -614,8 +617,8 @@ def _fit_batch(args, paths: list[str], unmatched: list[str], options: dict) -> i
 
         for pattern in unmatched:
             failed(pattern, f"{pattern}: no file matches")
-        outcomes = fit_files(paths, args.model, devices=devices, on_done=lambda outcome: progress.update(),
-                             **options)
+        outcomes = fit_files(paths, args.model, devices=devices, workers_per_device=args.workers,
+                             on_done=lambda outcome: progress.update(), **options)
         for outcome in outcomes:
             if outcome.result is None:
                 failed(outcome.path, outcome.error)

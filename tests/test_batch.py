@@ -93,6 +93,13 @@ def test_one_device_batch_keeps_input_order_and_reports_the_bad_file(one_device)
     assert one_device[0].result["source"].endswith("plastic.h5")
 
 
+def test_one_and_two_workers_on_a_device_give_the_same_results(one_device):
+    # The fixture ran the default, two fits at once on the CPU device.
+    one_worker = fit_files(PATHS, "ggx+lambert", workers_per_device=1)
+    check_equal([{"result": None if o.result is None else json.loads(json.dumps(o.result)), "error": o.error}
+                 for o in one_worker], one_device)
+
+
 def start_cli(*args):
     return subprocess.Popen([sys.executable, "-m", "fitbrdf", "fit", *PATHS, "--json", *map(str, args)], cwd=ROOT,
                             env=worker_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -9,15 +9,17 @@ stages and step counts differ from file to file, and vmapped, every file would r
 slowest one's steps through both sides of every branch of the solver (the scout's note in
 solve.py measured that cost on three starts).
 
-Within a process, one worker thread per device (`devices`, default jax.local_devices()) takes
-the next file from a shared queue, reads it and fits it with its device as JAX's default
-device (`jax.default_device` holds per thread: the fit's arrays and programs go there), while
-a reader thread of its own reads the file after it.  JAX releases the GIL while a device
-computes, so the devices work at once and reading overlaps fitting.  On a CPU, JAX has
-one device unless XLA_FLAGS asks for more (`cpu_devices_flag`), and one is what to use: a fit
-already spreads its large operations over the cores, and on a 2-core machine two CPU devices
-ran 20 MERL files 0.89x as fast as one (benchmarks/batch_merl.py, docs/benchmarks.md).  More
-devices pay where they are separate accelerators, and processes where they are separate hosts.
+Within a process, worker threads (`workers_for(device)` per device: two on a CPU, one on an
+accelerator; `devices`, default jax.local_devices()) take the next file from a shared queue
+and fit it with their device as JAX's default device (`jax.default_device` holds per thread:
+the fit's arrays and programs go there), while a reader thread of each reads the file after
+it.  JAX releases the GIL while a device computes, so the devices and workers work at once and
+reading overlaps fitting.  On a CPU, JAX has one device unless XLA_FLAGS asks for more
+(`cpu_devices_flag`), and one is what to use: a fit already spreads its large operations over
+the cores, two workers fill the cores its serial parts leave idle, and a second CPU device
+compiles every program again (on 20 MERL files two CPU devices ran 0.78x as fast as one,
+benchmarks/batch_merl.py, docs/benchmarks.md).  More devices pay where they are separate
+accelerators, and processes where they are separate hosts.
 
 Across processes, after `jax.distributed.initialize`: process k of P takes files k, k + P,
 ...; the outcomes are gathered to every process (`multihost_utils.process_allgather` of their
@@ -83,13 +85,22 @@ def _fit_one(path: str, model, reading: Future, device, fit_options) -> Outcome:
     return Outcome(path, result, error, str(device), jax.process_index(), time.perf_counter() - start)
 
 
-def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None,
+def workers_for(device) -> int:
+    """Fits at once on a device by default: two on a CPU, one on an accelerator.  A CPU fit
+    leaves cores idle in its serial parts (Python, numpy gathers, solves on a few thousand
+    samples), which a second fit fills; the two share the device's compiled programs, where a
+    second CPU device compiles its own (30 MERL files: 28.8 s against 32.4 s with one)."""
+    return 2 if device.platform == "cpu" else 1
+
+
+def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None, workers_per_device: int | None = None,
               read: Callable[[str], Samples] = read_samples,
               on_done: Callable[[Outcome], None] | None = None, **fit_options) -> list[Outcome]:
     """Fit `model` to every file of `paths`; one Outcome per file, in the order of `paths`,
     on every process.  devices: this process's devices to use (default all local ones);
-    read: path -> Samples; on_done(outcome) is called from the worker threads as each of this
-    process's files ends; fit_options go to fitbrdf.fit.fit."""
+    workers_per_device: fits at once on each (default `workers_for(device)`); read: path ->
+    Samples; on_done(outcome) is called from the worker threads as each of this process's files
+    ends; fit_options go to fitbrdf.fit.fit."""
     paths = [str(p) for p in paths]
     devices = list(devices) if devices is not None else jax.local_devices()
     if not devices:
@@ -127,7 +138,10 @@ def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None,
                 if on_done is not None:
                     on_done(outcome)
 
-    threads = [threading.Thread(target=worker, args=(device,), daemon=True) for device in devices[:max(len(mine), 1)]]
+    # Round robin, so that every device has a worker when there are fewer files than slots.
+    counts = [workers_per_device or workers_for(device) for device in devices]
+    slots = [device for k in range(max(counts)) for device, count in zip(devices, counts) if k < count]
+    threads = [threading.Thread(target=worker, args=(device,), daemon=True) for device in slots[:max(len(mine), 1)]]
     for thread in threads:
         thread.start()
     for thread in threads:
