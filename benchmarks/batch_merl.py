@@ -1,15 +1,18 @@
 """A batch of full-resolution MERL files, one model: wall time and peak memory of
-`fitbrdf fit FILES --table` on one device and on one device per core, in the same run.
+`fitbrdf fit FILES --table`, against one fit at a time in the same run.
 
-    python benchmarks/batch_merl.py [--files 100] [--devices 2] [--baseline-files 20] [--dir DIR]
+    python benchmarks/batch_merl.py [--files 100] [--devices 1] [--workers N] [--baseline-files 20]
+                                    [--cache] [--dir DIR]
 
 The files: the real measured materials of ../shared/realdata (59, written by its MERL writer),
 then synthetic Lambert+GGX materials with seeded random parameters up to --files.  They are
 written into --dir (kept, and reused by a later run with the same --dir) or a temporary
 folder (removed).  Each batch is one fresh `fitbrdf fit` process with the compilation cache
-off, so compiles are included; peak resident memory is the process's, from wait4.  The
-baseline: the first --baseline-files files with --devices 1 and with --devices N, one after
-the other in the same run, as a ratio.
+off, so compiles are included (--cache: with a new cache folder that a first batch fills, the
+second batch timed, as every later run would be); peak resident memory is the process's, from
+wait4.  The baseline: the first --baseline-files files with one device and one worker (one
+fit at a time), and with --devices and --workers, one after the other in the same run, as a
+ratio.
 """
 from __future__ import annotations
 
@@ -58,12 +61,14 @@ def write_files(folder: str, count: int) -> list[str]:
     return paths
 
 
-def timed_batch(paths: list[str], devices: int, model: str, table: str) -> tuple[float, float, list[dict]]:
+def timed_batch(paths: list[str], devices: int, workers: int | None, model: str, table: str,
+                cache: str = "") -> tuple[float, float, list[dict]]:
     """(wall seconds, peak resident MiB, table rows) of one `fitbrdf fit` batch process."""
-    env = dict(os.environ, FITBRDF_CACHE_DIR="")
+    env = dict(os.environ, FITBRDF_CACHE_DIR=cache)
     env.pop("XLA_FLAGS", None)
-    wall, rss = timed_process([sys.executable, "-m", "fitbrdf", "fit", *paths, "--model", model, "--devices",
-                               str(devices), "--table", table, "--force"], env)
+    options = ["--devices", str(devices)] + (["--workers", str(workers)] if workers else [])
+    wall, rss = timed_process([sys.executable, "-m", "fitbrdf", "fit", *paths, "--model", model, *options,
+                               "--table", table, "--force"], env)
     with open(table, newline="") as handle:
         rows = list(csv.DictReader(handle))
     return wall, rss, rows
@@ -72,13 +77,15 @@ def timed_batch(paths: list[str], devices: int, model: str, table: str) -> tuple
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--files", type=int, default=100)
-    parser.add_argument("--devices", type=int, default=os.cpu_count())
-    parser.add_argument("--baseline-files", type=int, default=20, help="files of the one-device baseline (0: none)")
+    parser.add_argument("--devices", type=int, default=1)
+    parser.add_argument("--workers", type=int, help="fits at once per device (default: fitbrdf's)")
+    parser.add_argument("--cache", action="store_true", help="time a batch that finds its programs compiled")
+    parser.add_argument("--baseline-files", type=int, default=20, help="files of the one-at-a-time baseline (0: none)")
     parser.add_argument("--model", default="ggx+lambert")
     parser.add_argument("--dir", help="where the files are written and kept (default: a temporary folder)")
     args = parser.parse_args()
-    if args.files < 1 or args.devices < 1 or args.baseline_files < 0:
-        parser.error("--files and --devices must be positive, --baseline-files non-negative")
+    if args.files < 1 or args.devices < 1 or (args.workers is not None and args.workers < 1) or args.baseline_files < 0:
+        parser.error("--files, --devices and --workers must be positive, --baseline-files non-negative")
     folder = args.dir or tempfile.mkdtemp(prefix="fitbrdf-batch-")
     os.makedirs(folder, exist_ok=True)
     try:
@@ -87,23 +94,29 @@ def main() -> None:
         print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
               f"{time.strftime('%Y-%m-%d')}")
         n_real = sum(1 for p in paths if not os.path.basename(p).startswith("synthetic-"))
+        cache = os.path.join(folder, "jax-cache") if args.cache else ""
         print(f"files: {len(paths)} full MERL grids ({n_real} real, {len(paths) - n_real} synthetic), "
               f"written in {time.perf_counter() - t0:.0f} s; model {args.model}, log metric, preset default, "
-              "compilation cache off")
+              f"compilation cache {'filled by a first batch' if cache else 'off'}")
         table = os.path.join(folder, "batch.csv")
-        wall, rss, rows = timed_batch(paths, args.devices, args.model, table)
+        if cache:
+            shutil.rmtree(cache, ignore_errors=True)
+            filling, _, _ = timed_batch(paths, args.devices, args.workers, args.model, table, cache)
+            print(f"the batch that filled the cache: {filling:.1f} s")
+        wall, rss, rows = timed_batch(paths, args.devices, args.workers, args.model, table, cache)
         converged = sum(r["status"] == "successful" for r in rows)
-        print(f"{args.devices} device(s): {wall:.1f} s for {len(paths)} files ({wall / len(paths):.2f} s per file), "
-              f"peak RSS {rss:.0f} MiB, {converged} of {len(rows)} converged")
+        workers = f"{args.workers} worker(s) each" if args.workers else "fitbrdf's default workers"
+        print(f"{args.devices} device(s), {workers}: {wall:.1f} s for {len(paths)} files "
+              f"({wall / len(paths):.2f} s per file), peak RSS {rss:.0f} MiB, {converged} of {len(rows)} converged")
         if args.baseline_files:
             # Both on the same files, so that each pays its compiles over the same count.
             subset = paths[:args.baseline_files]
-            one_wall, one_rss, one_rows = timed_batch(subset, 1, args.model, table)
-            many_wall, _, _ = timed_batch(subset, args.devices, args.model, table)
+            one_wall, one_rss, one_rows = timed_batch(subset, 1, 1, args.model, table, cache)
+            many_wall, _, _ = timed_batch(subset, args.devices, args.workers, args.model, table, cache)
             spread = {r["file"]: r for r in rows}
             same = sum(spread[r["file"]]["loss_value"] == r["loss_value"] for r in one_rows)
-            print(f"baseline on the first {len(subset)} files: 1 device {one_wall:.1f} s (peak RSS {one_rss:.0f} MiB), "
-                  f"{args.devices} devices {many_wall:.1f} s: {one_wall / many_wall:.2f}x; "
+            print(f"baseline on the first {len(subset)} files: one fit at a time {one_wall:.1f} s (peak RSS "
+                  f"{one_rss:.0f} MiB), the batch's settings {many_wall:.1f} s: {one_wall / many_wall:.2f}x; "
                   f"{same} of {len(subset)} losses equal to the batch's")
     finally:
         if not args.dir:
