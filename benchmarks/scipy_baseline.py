@@ -3,6 +3,7 @@ and metric, timed in the same run.
 
     python benchmarks/scipy_baseline.py [--material plastic | --real nielsen/paintedmetal]
                                         [--model ggx+lambert] [--grid full|N_H,N_D,N_PHI]
+                                        [--presets default,fast]
 
 The baseline is MINPACK Levenberg-Marquardt (method='lm') with its finite-difference
 Jacobian, from the same generic start, on the same unconstrained parameters, minimising the
@@ -30,7 +31,9 @@ def main():
     parser.add_argument("--model", default="ggx+lambert")
     parser.add_argument("--grid", default="full", help="'full' (a MERL file) or N_H,N_D,N_PHI")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--presets", default="default,fast", help="fitbrdf presets timed, comma-separated")
     args = parser.parse_args()
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
 
     import jax
 
@@ -66,13 +69,15 @@ def main():
         truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
         samples = synthesize(truth_model, tuple(int(v) for v in args.grid.split(",")))
 
-    fit(samples, args.model)
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        result = fit(samples, args.model)
-        times.append(time.perf_counter() - t0)
-    ours = min(times)
+    ours = {}
+    for preset in presets:
+        fit(samples, args.model, preset=preset)
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            result = fit(samples, args.model, preset=preset)
+            times.append(time.perf_counter() - t0)
+        ours[preset] = (min(times), result)
     exact = fit(samples, args.model, preset="exact")
 
     start = make_model(args.model, n_channels=samples.n_channels)
@@ -97,14 +102,14 @@ def main():
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
           f"jax {jax.__version__}, scipy {scipy.__version__}")
     print(f"data: {args.real or args.material}, {samples.n} samples x {samples.n_channels} channels, model {args.model}, log metric")
-    print(f"fitbrdf (warm, best of {args.repeats}): {ours:.3f} s, log error {result.loss_value:.3e}, "
-          f"status {result.status}")
-    print(f"scipy least_squares lm (finite differences): {theirs:.2f} s, log error {their_loss:.3e}, "
+    print(f"scipy least_squares lm (finite differences): {theirs:.2f} s, log error {their_loss:.10g}, "
           f"{baseline.nfev} evaluations, status {baseline.status}")
-    print(f"fitbrdf exact preset: log error {exact.loss_value:.10g} (default / exact - 1 = "
-          f"{result.loss_value / exact.loss_value - 1:.2e})")
-    print(f"ratio: fitbrdf is {theirs / ours:.1f}x faster, loss ratio (scipy / fitbrdf) "
-          f"{their_loss / max(result.loss_value, 1e-300):.6g}")
+    print(f"fitbrdf exact preset: log error {exact.loss_value:.10g}")
+    for preset, (seconds, result) in ours.items():
+        print(f"fitbrdf preset {preset} (warm, best of {args.repeats}): {seconds:.3f} s, log error "
+              f"{result.loss_value:.10g} ({preset} / exact - 1 = {result.loss_value / exact.loss_value - 1:.2e}), "
+              f"status {result.status}; {theirs / seconds:.1f}x faster than scipy, loss ratio (scipy / fitbrdf) "
+              f"{their_loss / max(result.loss_value, 1e-300):.6g}")
 
 
 if __name__ == "__main__":

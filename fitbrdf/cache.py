@@ -2,7 +2,7 @@
 
 A fit compiles a handful of XLA programs per model structure, metric and sample-count
 bucket.  Kept on disk, a second process fitting the same model skips compiling them; it still
-traces them (optimistix's solvers take seconds of Python to trace).  Every program is kept,
+traces and lowers them (about 1.7 s of Python for a Lambert+GGX fit of a MERL file).  Every program is kept,
 however fast it compiled: a fit also runs ~80 small operations eagerly, each compiled on
 first use for its shape (~30 ms each).  Measured on this project's 2-core CPU, the whole
 `fitbrdf fit data_synthetic/diffuse.h5 --model lambert` process: 11.0 s with an empty cache,

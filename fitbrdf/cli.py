@@ -191,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing --out or --table file")
     p.add_argument("--json", action="store_true", help="print the result (a batch: its table rows) as JSON")
     p.add_argument("--devices", type=_positive_int, metavar="N",
-                   help="a batch: fit N files at once, one per device (default: every device JAX has; on a "
-                   "CPU that is one, whose fits already use every core; N > 1 makes N CPU devices)")
+                   help="a batch: fit on N devices at once (default: every device JAX has; on a CPU that is "
+                   "one, whose fits already use every core; N > 1 makes N CPU devices, each compiling its own)")
     p.add_argument("--workers", type=_positive_int, metavar="N",
                    help="a batch: fits at once on each device (default 2 on a CPU, where a second fit fills the "
                    "cores that one leaves idle, 1 on an accelerator)")
