@@ -443,8 +443,7 @@ def fit(
         stage_data.append(("subset", data.stratified(subset_size, seed)))
     if data.n > stage_data[-1][1].n:
         stage_data.append(("polish", data))
-    features = init.estimate_features(
-        stage_data[1][1] if len(stage_data) > 2 else data.materialise() if len(stage_data) > 1 else stage_data[0][1])
+    features = init.estimate_features(dict(stage_data).get("subset") or data.materialise())
     timings = {"prepare": time.perf_counter() - t0}
 
     stages, u, stats = [], None, None
@@ -523,7 +522,6 @@ def fit(
         fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
         if rho.max() > 1.0 + constraints.SLACK:
-            entries = init._scale_entries(fitted, problems["scout"].geometry)
             fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
             u = layout.compiled_to_unconstrained(fitted)
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
