@@ -59,17 +59,21 @@ def sum_over_blocks(per_block, problem):
     return jax.lax.scan(add, zero, blocks)[0]
 
 
+def jacobian(residuals, u):
+    """(J, r) of residuals(u) (flat) in one forward-mode pass: the residuals come with the
+    tangents instead of from another evaluation."""
+    return jax.jacfwd(lambda v: (residuals(v),) * 2, has_aux=True)(u)
+
+
 def normal_equations(residuals, u, problem, extra=None):
     """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples;
     extra(u), if given, adds a few residuals that depend on u alone (the energy penalty)."""
-    def one(block):
-        jac, r = jax.jacfwd(lambda v: (residuals(v, block),) * 2, has_aux=True)(u)
+    def sums_of(jac, r):
         return r @ r, jac.T @ r, jac.T @ jac
 
-    sums = sum_over_blocks(one, problem)
+    sums = sum_over_blocks(lambda block: sums_of(*jacobian(lambda v: residuals(v, block), u)), problem)
     if extra is not None:
-        jac, r = jax.jacfwd(lambda v: (extra(v),) * 2, has_aux=True)(u)
-        sums = jax.tree.map(jnp.add, sums, (r @ r, jac.T @ r, jac.T @ jac))
+        sums = jax.tree.map(jnp.add, sums, sums_of(*jacobian(extra, u)))
     return sums
 
 

@@ -236,7 +236,7 @@ def _compiled_report(layout: Layout, metric_name: str):
     def report(u, problem):
         """The minimised metric's error, and the Jacobian's J^T J, J^T r and J^T diag(r^2) J at u."""
         def block_sums(block):
-            jac, r = jax.jacfwd(lambda v: (residuals(v, block),) * 2, has_aux=True)(u)
+            jac, r = lm.jacobian(lambda v: residuals(v, block), u)
             return {"sum_sq": r @ r, "normal": jac.T @ jac, "gradient": jac.T @ r,
                     "meat": (jac * (r * r)[:, None]).T @ jac}
 
