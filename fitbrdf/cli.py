@@ -1208,6 +1208,9 @@ COMMANDS = {"fit": _cmd_fit, "synth": _cmd_synth, "info": _cmd_info, "models": _
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .allocator import keep_freed_memory
+
+    keep_freed_memory()
     import jax
 
     # Fits and synthetic files are computed in float64: parameters are recovered to 1e-3

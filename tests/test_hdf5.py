@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fitbrdf.errors import FitbrdfError, InputFileError
+from fitbrdf.io.samples import _known_sound, freeze, is_frozen
 from fitbrdf.io import (
     Samples,
     atomic_output,
@@ -450,3 +451,24 @@ def test_failing_hdf5_writer_leaves_nothing(tmp_path, samples, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         write_samples_hdf5(tmp_path / "out.h5", samples)
     assert os.listdir(tmp_path) == []
+
+
+def test_check_remembers_only_arrays_that_cannot_change():
+    samples = make_samples()
+    samples.check()
+    samples.wi[7] = (3.0, 0.0, 0.0)  # writeable: checked again, and refused
+    with pytest.raises(FitbrdfError, match="wi are not unit vectors"):
+        samples.check()
+    frozen = make_samples()
+    for a in (frozen.wi, frozen.wo, frozen.weight):
+        freeze(a)
+    frozen.check()
+    assert all(_known_sound(a, what) for a, what in ((frozen.wi, "unit"), (frozen.wo, "unit"),
+                                                       (frozen.weight, "measure")))
+    with pytest.raises(ValueError, match="read-only"):
+        frozen.wi[7] = (3.0, 0.0, 0.0)
+    # A read-only view of a writeable array can change through it: not remembered.
+    owner = np.ones((4, 3))
+    view = owner[:]
+    view.setflags(write=False)
+    assert not is_frozen(view) and is_frozen(freeze(view)) and not owner.flags.writeable

@@ -370,8 +370,12 @@ def test_to_samples(merl_path, merl_table):
     np.testing.assert_array_equal(samples.valid, above)
     np.testing.assert_allclose(samples.value[samples.valid], analytic_brdf(wi[above], wo[above]), rtol=1e-15)
     samples.check()
-    samples.wi[0, 0] = 0.5  # Samples own their arrays: the shared grid is unaffected
-    assert half_diff_grid()[0][0, 0] == merl_table.to_samples().wi[0, 0] != 0.5
+    # Every file's samples share one grid, read-only: no sample set can change another's.
+    assert merl_table.to_samples().wi is samples.wi
+    for name in ("wi", "wo", "weight"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(samples, name)[0] = 0.5
+    np.testing.assert_array_equal(samples.wi, wi)
 
 
 def test_read_samples_recognises_merl_by_name_and_by_size(merl_bytes, merl_path, tmp_path):

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import DataError, InputFileError
 from .atomic import atomic_output
 from .paths import check_input_file
-from .samples import Samples
+from .samples import Samples, freeze
 
 MERL_DIMS = (90, 90, 180)
 MERL_SCALE = (1.0 / 1500.0, 1.15 / 1500.0, 1.66 / 1500.0)
@@ -106,11 +106,9 @@ def half_diff_grid(n_h=90, n_d=90, n_phi=180):
 
 @functools.lru_cache(maxsize=1)
 def _merl_grid():
-    """The full-size grid, computed once per process; read-only so that sharing it is safe."""
-    arrays = half_diff_grid(*MERL_DIMS)
-    for a in arrays:
-        a.setflags(write=False)
-    return arrays
+    """The full-size grid, computed once per process, which every file's samples share:
+    read-only so that sharing it is safe."""
+    return tuple(freeze(a) for a in half_diff_grid(*MERL_DIMS))
 
 
 def bin_indices(theta_h, theta_d, phi_d):
@@ -201,8 +199,9 @@ class MerlTable:
         wi, wo, weight, above = _merl_grid()
         # Row-major, as every consumer reads whole samples (a fit's row gathers: 4x faster).
         value = np.multiply(self.stored.reshape(len(MERL_CHANNELS), -1).T, _SCALE, order="C")
+        # The grid itself, read-only: copying it took 20 ms per file.
         return Samples(
-            wi=wi.copy(), wo=wo.copy(), value=value, weight=weight.copy(),
+            wi=wi, wo=wo, value=value, weight=weight,
             valid=self.valid.reshape(-1) & above,
             channels=MERL_CHANNELS, units="1/sr", source=self.source,
             attrs={"format": "merl", "grid": list(MERL_DIMS)},

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from typing import Any
 
 import numpy as np
@@ -9,6 +10,42 @@ import numpy as np
 from ..errors import FitbrdfError
 
 UNIT_TOLERANCE = 1e-6
+
+
+def freeze(a: np.ndarray) -> np.ndarray:
+    """a made read-only, with the array it is a view of (views taken of that earlier stay as
+    they were: freeze arrays that nothing else has seen)."""
+    view = a
+    while isinstance(view, np.ndarray):
+        view.setflags(write=False)
+        view = view.base
+    return a
+
+
+def is_frozen(a: np.ndarray) -> bool:
+    """Whether a and the array it is a view of are read-only."""
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return True
+
+
+# (id, property) of read-only arrays that an earlier check found sound: the MERL grid's
+# directions and measure, which every file's samples share, were checked again by every fit
+# (28 ms of a 0.3 s fit).  The weak reference tells a live array from a new one at a reused id.
+_SOUND: dict[tuple[int, str], weakref.ref] = {}
+
+
+def _known_sound(a: np.ndarray, what: str) -> bool:
+    ref = _SOUND.get((id(a), what))
+    return ref is not None and ref() is a
+
+
+def _remember_sound(a: np.ndarray, what: str) -> None:
+    if is_frozen(a):
+        key = (id(a), what)
+        _SOUND[key] = weakref.ref(a, lambda _, key=key: _SOUND.pop(key, None))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -70,18 +107,23 @@ class Samples:
         """
         name = self.source or "samples"
         for label, v in (("wi", self.wi), ("wo", self.wo)):
+            if _known_sound(v, "unit"):
+                continue
             squared = np.square(v) @ np.ones(v.shape[1])
             # A quick test where all is well (a MERL file: 3 million directions; NaN fails it),
             # the diagnosis after.
             if np.abs(squared - 1.0, out=squared).max(initial=0.0) <= UNIT_TOLERANCE:
+                _remember_sound(v, "unit")
                 continue
             if not np.all(np.isfinite(v)):
                 raise FitbrdfError(f"{name}: {label} holds non-finite values")
             worst = np.max(np.abs(np.sqrt(np.square(v) @ np.ones(v.shape[1])) - 1.0), initial=0.0)
             if worst > UNIT_TOLERANCE:
                 raise FitbrdfError(f"{name}: {label} are not unit vectors (|norm - 1| up to {worst:.3g})")
-        if not np.all(np.isfinite(self.weight)) or np.any(self.weight < 0):
-            raise FitbrdfError(f"{name}: weights must be finite and non-negative")
+        if not _known_sound(self.weight, "measure"):
+            if not np.all(np.isfinite(self.weight)) or np.any(self.weight < 0):
+                raise FitbrdfError(f"{name}: weights must be finite and non-negative")
+            _remember_sound(self.weight, "measure")
         # Whole-array first: per row, numpy's reduction is fifteen times slower.
         if not np.isfinite(self.value).all():
             bad = self.valid & ~np.all(np.isfinite(self.value), axis=1)
