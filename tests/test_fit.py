@@ -116,8 +116,8 @@ def test_fit_with_two_percent_noise_is_within_tolerance_and_three_standard_error
 def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
     # The fast preset's polish takes J^T J and J^T diag(r^2) J from its 16,384-sample subset
     # (fitbrdf.fit.solve._SubsetCurvature); the exact preset uses every sample's Jacobian.
-    # Measured here: losses equal to 3e-9, standard errors within 2.2%; on a full MERL grid of
-    # noisy plastic (default preset) within 1.8%.
+    # Measured here: losses equal to 4e-14 (the polish's last step checked by the errors' pass),
+    # standard errors within 2.2%; on a full MERL grid of noisy plastic (default preset) within 1.8%.
     entry = MATERIALS["plastic"]
     samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=2)
     exact = fit(samples, entry["model"], "log", preset="exact", energy=False)
@@ -126,11 +126,19 @@ def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
         ("scout", 4096), ("subset", 1 << 14), ("polish", samples.n)]
     assert fast.stages[-1]["curvature_samples"] == 1 << 14
     assert exact.converged and fast.converged
-    assert abs(fast.loss_value / exact.loss_value - 1.0) < 1e-6
+    assert abs(fast.loss_value / exact.loss_value - 1.0) < 1e-9
     for key, se in exact.uncertainty["standard_errors"].items():
         ratio = np.asarray(fast.uncertainty["standard_errors"][key]) / np.asarray(se)
         assert np.all(np.abs(ratio - 1.0) < 0.1), (key, ratio)
     assert "subset" in fast.uncertainty["method"] and "subset" not in exact.uncertainty["method"]
+    # The polish's last step is checked by the pass that gives every metric's error: they are
+    # the errors of the final model on every sample.
+    used = samples.select(samples.valid)
+    wi, wo = jnp.asarray(used.wi), jnp.asarray(used.wo)
+    f, cos_i = fast.model(wi, wo), wi[:, 2]
+    for name, metric in METRICS.items():
+        independent = float(metric_error(metric, f, jnp.asarray(used.value), cos_i, jnp.asarray(used.weight)))
+        assert fast.metrics[name] == pytest.approx(independent, rel=1e-12), name
 
 
 def test_cosine_l2_fit_recovers_plastic():

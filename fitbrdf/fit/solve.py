@@ -12,6 +12,7 @@ settings); JAX then caches one executable per bucket.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import time
 
@@ -44,9 +45,13 @@ _STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonlinear_diverge
 # A scout stage that is not the last only chooses the basin and the start of the next stage.
 EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # After a subset stage has converged to the requested tolerance, the polish on every sample
-# starts within sampling error of its optimum; it stops at this looser tolerance, which kept
-# the fast and default presets' loss within 1e-7 of the exact preset's on measured paint.
-POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-6, 1e-8, 5
+# starts within sampling error of its optimum, and its Gauss-Newton steps (with the subset's
+# J^T J) shrink what is left to gain about thirtyfold each (measured paint: predicted decreases
+# of r.r 1.2e-4, 1.1e-7, 4.1e-9, 1.5e-10 of r.r).  A step predicted to gain less than
+# FINAL_STEP_RTOL of r.r is the last: it is taken and checked by the pass that computes every
+# metric's error, which the fit needs anyway, so it costs no gradient pass.
+POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-9, 1e-8, 5
+FINAL_STEP_RTOL = 1e-6
 # The energy stage re-solves on the scout's samples with penalty residuals, from the fit
 # scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
 # the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
@@ -127,13 +132,18 @@ def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
     return out
 
 
+_GATHERS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-gather")
+
+
 def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
     n = rows.size
     rows = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
-    weight = _aligned_rows(samples.weight, rows, dtype)
+    # Two threads: numpy's gathers release the GIL, and a MERL file's took 35 ms on one core, 22 on two.
+    weight, wi, wo, value = _GATHERS.map(lambda a: _aligned_rows(a, rows, dtype),
+                                         (samples.weight, samples.wi, samples.wo, samples.value))
     weight[n:] = 0.0
-    wi, wo, value = (jax.device_put(_aligned_rows(a, rows, dtype)) for a in (samples.wi, samples.wo, samples.value))
+    wi, wo, value = (jax.device_put(a) for a in (wi, wo, value))
     geometry, prepared, scale = _derived(wi, wo, value, jax.device_put(weight), metric_name)
     # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
     return _Problem(geometry._replace(wi=wi, wo=wo), value, prepared, scale)
@@ -313,19 +323,21 @@ class _SubsetCurvature:
                 "derivative": curvature["derivative"]}
 
 
-def _gauss_newton_steps(stats_at, u, rtol: float, atol: float):
+def _gauss_newton_steps(stats_at, u, rtol: float, atol: float, final_at=None):
     """Gauss-Newton steps from u, each taken only if it lowers the loss, until the predicted
     decrease is below rtol of the loss (atol bounds the loss, an RMS, below which nothing is
     left to gain).  stats_at(u) gives the loss (the minimised metric's error), the gradient
     J^T r and the curvature J^T J.
 
     Two uses.  The polish after a subset stage (stats from _SubsetCurvature): the subset
-    optimum is within sampling error of the full one and so are the curvatures, so one step
-    finishes the job and a second pass confirms it.  The refinement after a damped solve on
+    optimum is within sampling error of the full one and so are the curvatures, so two steps
+    finish the job, the second checked by final_at.  The refinement after a damped solve on
     every sample: Levenberg-Marquardt stops when one step changes the parameters and the loss
     by less than its tolerances, and in a curved valley (ks, f0 and alpha on measured paint)
     its damping keeps the steps that small short of the optimum: on paintedmetal the exact
     preset stopped 2.2e-4 above the loss that the subset presets reached.
+    final_at(u), if given, gives the loss without the gradient: a step predicted to gain less
+    than FINAL_STEP_RTOL of the loss squared is then the last, checked by it alone.
     Returns (u, stats at u, steps, why it stopped: "converged", "no decrease", "nonfinite" or
     "max steps")."""
     stats = stats_at(u)
@@ -335,9 +347,15 @@ def _gauss_newton_steps(stats_at, u, rtol: float, atol: float):
         if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(normal))):
             return u, stats, step, "nonfinite"  # overflowed residuals: nothing to step on
         delta = -np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ gradient
-        if not np.all(np.isfinite(delta)) or -gradient @ delta <= rtol * sum_sq + atol**2:
+        predicted = -gradient @ delta
+        if not np.all(np.isfinite(delta)) or predicted <= rtol * sum_sq + atol**2:
             return u, stats, step, "converged"
         trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
+        if final_at is not None and predicted <= FINAL_STEP_RTOL * sum_sq:
+            final = final_at(trial)
+            if float(final["loss"]) ** 2 < sum_sq:
+                return trial, final, step + 1, "converged"
+            return u, stats, step, "no decrease"
         trial_stats = stats_at(trial)
         if not float(trial_stats["loss"]) ** 2 < sum_sq:
             return u, stats, step, "no decrease"
@@ -473,10 +491,15 @@ def fit(
                           iterations=int(steps[best]), loss_value=float(losses[best]))
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
+
+            def final_at(u_at, problem=problem):
+                errors = _errors(layout.compiled_to_model(u_at), problem)
+                return {"loss": errors[metric.name], "errors": errors, "at": u_at}
+
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
                                          problems["subset"], stage.weight, subset.weight, *last_solve)
             u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL),
-                                                       max(atol, POLISH_ATOL))
+                                                       max(atol, POLISH_ATOL), final_at)
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
             record.update(iterations=steps, loss_value=float(stats["loss"]), solver="gauss-newton",
                           curvature_samples=subset.n)
@@ -534,10 +557,12 @@ def fit(
                        "time_s": time.perf_counter() - t_energy})
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
+    # Where the polish ended with every metric's error at the final parameters, they are kept.
+    known_errors = stats["errors"] if stats is not None and stats.get("at") is u else None
     # The last stage always holds every sample.
     if stats is None or "meat" not in stats:
         stats = curvature.uncertainty(u) if curvature else report(u, problem)
-    errors = {k: float(v) for k, v in _errors(fitted, problem).items()}
+    errors = {k: float(v) for k, v in (known_errors or _errors(fitted, problem)).items()}
     if stages[-1]["loss_value"] is None:
         stages[-1]["loss_value"] = errors[metric.name]
     if not np.isfinite(errors[metric.name]):
