@@ -1,12 +1,13 @@
 """glibc's allocator kept from handing large freed blocks back to the system, for the CLI.
 
-Every fit builds its problem on every sample anew (a MERL file: about 180 MB in float64, in
-blocks of 9-26 MB).  glibc serves blocks that large with mmap and unmaps them when they are
-freed, so each fit wrote into fresh pages: 45,700 page faults for one problem, which made
-building it take 70-200 ms where, in pages already mapped, it took 40 ms.  With both thresholds
+Every fit builds its problem on every sample anew: for a MERL file about 190 MB in float64,
+in arrays of 9-26 MB.  glibc serves blocks that large with mmap and unmaps them when they are
+freed, so each fit wrote into fresh pages (measured on a pass writing 180 MB: 45,700 page
+faults, 120-330 ms, against 39-41 ms when it found its pages mapped).  With both thresholds
 raised, freed blocks stay in the heap and the next fit of a batch reuses them (100 MERL files:
-65.2 -> 59.9 s, docs/benchmarks.md).  Only the CLI calls this: a library should not change its
-host's allocator.  FITBRDF_MALLOC=0 leaves the allocator alone.
+59.3 s, against 62.3 s with FITBRDF_MALLOC=0 in the same session; docs/benchmarks.md).  Only
+the CLI calls this: a library should not change its host's allocator.  FITBRDF_MALLOC=0
+leaves the allocator alone.
 """
 from __future__ import annotations
 

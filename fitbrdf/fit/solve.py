@@ -300,19 +300,21 @@ class _SubsetCurvature:
     """
 
     def __init__(self, report, full_pass, full_problem, subset_problem, full_weight, subset_weight,
-                 start=None, start_normal=None):
+                 start_normal=None):
         self.report, self.full_pass = report, full_pass
         self.full_problem, self.subset_problem = full_problem, subset_problem
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
-        # The subset solve ends with J^T J at its optimum, where the polish starts.
+        # The subset solve ends with J^T J at its optimum, where the polish starts; every step
+        # of the polish uses it (its steps are within sampling error: on measured paint they
+        # shrank what is left to gain thirtyfold each, as with the subset's J^T J at each step).
         known = start_normal is not None and np.all(np.isfinite(np.asarray(start_normal)))
-        self.start, self.start_normal = (start, start_normal) if known else (None, None)
+        self.start_normal = start_normal if known else None
 
     def stats(self, u):
-        """The full set's loss and gradient, and the subset's J^T J (with J^T diag(r^2) J and
-        the maps' derivatives, unless u is the start, whose J^T J is known)."""
+        """The full set's loss and gradient, and J^T J: the subset solve's where it gave one,
+        else the subset's at u (with J^T diag(r^2) J and the maps' derivatives)."""
         full = self.full_pass(u, self.full_problem)
-        if u is self.start:
+        if self.start_normal is not None:
             return {"loss": full["loss"], "gradient": full["gradient"], "normal": self.start_normal}
         return {"loss": full["loss"], "gradient": full["gradient"], **self.uncertainty(u)}
 
@@ -497,7 +499,7 @@ def fit(
                 return {"loss": errors[metric.name], "errors": errors, "at": u_at}
 
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
-                                         problems["subset"], stage.weight, subset.weight, *last_solve)
+                                         problems["subset"], stage.weight, subset.weight, last_normal)
             u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL),
                                                        max(atol, POLISH_ATOL), final_at)
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
@@ -506,7 +508,7 @@ def fit(
         else:
             u_new, result, steps, loss_value, normal = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
-            last_solve = (u, normal) if u is u_new else ()
+            last_normal = normal if u is u_new else None
             record.update(iterations=int(steps), loss_value=float(loss_value))
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
