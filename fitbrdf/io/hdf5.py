@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import FitbrdfError, InputFileError
 from .atomic import atomic_output
 from .paths import check_input_file
-from .samples import Samples
+from .samples import Samples, freeze
 
 SAMPLES_FORMAT = "fitbrdf-samples"
 SAMPLES_VERSION = 1
@@ -203,8 +203,10 @@ def read_samples_hdf5(path) -> Samples:
         raise InputFileError(path, f"damaged HDF5 data ({error})") from None
     if not np.all((valid == 0) | (valid == 1)):
         raise InputFileError(path, "dataset 'valid' holds values other than 0 and 1")
+    # Read-only, as a MERL file's grid: the check below is then remembered (Samples.check),
+    # and a fit of these samples does not repeat it.
     samples = Samples(
-        wi=wi, wo=wo, value=value, weight=weight, valid=valid.astype(bool),
+        wi=freeze(wi), wo=freeze(wo), value=value, weight=freeze(weight), valid=valid.astype(bool),
         channels=channels, units=units, source=os.fspath(path), attrs=attrs,
     )
     try:
