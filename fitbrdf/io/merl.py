@@ -199,7 +199,7 @@ class MerlTable:
         wi, wo, weight, above = _merl_grid()
         # Row-major, as every consumer reads whole samples (a fit's row gathers: 4x faster).
         value = np.multiply(self.stored.reshape(len(MERL_CHANNELS), -1).T, _SCALE, order="C")
-        # The grid itself, read-only: copying it took 20 ms per file.
+        # The grid itself, read-only, rather than 82 MB of copies per file.
         return Samples(
             wi=wi, wo=wo, value=value, weight=weight,
             valid=self.valid.reshape(-1) & above,
