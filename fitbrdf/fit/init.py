@@ -34,6 +34,7 @@ from ..geometry import local_geometry
 from ..io.samples import Samples
 from ..models import LobeSum
 from .losses import Metric
+from .transforms import Layout
 
 # Width-like parameters by name, each as a function of a GGX-equivalent alpha.  The exponents
 # use the Blinn-Phong / Beckmann correspondence n = 2 / alpha^2 - 2 (Walter et al. 2007).
@@ -53,11 +54,6 @@ ROUGHNESS_GRID = (0.01, 0.03, 0.1, 0.3)
 N_CANDIDATES = 12
 _AFFINE_RTOL = 1e-6
 INTERIOR_MARGIN = 1e-3
-
-
-@jax.jit
-def _evaluate(model: LobeSum, geometry):
-    return model.eval(geometry)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,60 +165,92 @@ def _set(model: LobeSum, index: int, name: str, value) -> LobeSum:
     return eqx.tree_at(lambda m: getattr(m.lobes[index], name), model, new)
 
 
-def _with_estimates(start: LobeSum, features: Features, alpha: float) -> LobeSum:
-    model = start
-    diffuse_done = False
-    for index, lobe in enumerate(start.lobes):
+# Candidates are built as flat physical vectors (Layout.physical_vector) in numpy and
+# evaluated in batches: built one model at a time, with a compiled evaluation each, the
+# candidates of a Lambert+GGX fit took 25 ms, most of it in Python.
+
+@functools.lru_cache(maxsize=64)
+def _batched_eval(layout: Layout):
+    """f (B, N, C) of physical vectors (B, P) at a geometry, compiled once per layout."""
+    return jax.jit(jax.vmap(lambda x, geometry: layout.from_physical(x).eval(geometry), in_axes=(0, None)))
+
+
+@functools.lru_cache(maxsize=64)
+def _batched_unconstrained(layout: Layout):
+    return jax.jit(jax.vmap(layout.unconstrained_of_physical))
+
+
+def _with_value(x: np.ndarray, entry, value) -> np.ndarray:
+    """x with entry's elements set to value (broadcast to the entry's shape)."""
+    x = x.copy()
+    x[entry.start:entry.start + entry.size] = np.broadcast_to(np.asarray(value, float), entry.shape).ravel()
+    return x
+
+
+def _with_estimates(layout: Layout, start: LobeSum, features: Features, alpha: float) -> np.ndarray:
+    """The start's physical vector with its widths (at GGX-equivalent alpha, each further lobe
+    of a kind 0.3 times narrower), the first diffuse lobe's albedo and f0 read from the data."""
+    x = layout.physical_vector(start)
+    diffuse_lobe = next((index for index, lobe in enumerate(start.lobes)
+                         if any(name in DIFFUSE_PARAMETERS for name in lobe.bounds)), None)
+    for entry in layout.entries:
+        index = layout.labels.index(entry.label)
+        lobe = start.lobes[index]
         rank = sum(1 for other in start.lobes[:index] if type(other) is type(lobe))
-        for name, bounds in lobe.bounds.items():
-            if name in WIDTH_FROM_ALPHA:
-                value = WIDTH_FROM_ALPHA[name](alpha * 0.3**rank)
-            elif name in DIFFUSE_PARAMETERS and not diffuse_done:
-                value = np.pi * features.diffuse if name in lobe.per_channel else np.pi * features.diffuse.mean()
-            elif name == "f0":
-                value = features.f0
-            else:
-                continue
-            model = _set(model, index, name, _interior(value, bounds))
-        diffuse_done = diffuse_done or any(n in DIFFUSE_PARAMETERS for n in lobe.bounds)
-    return model
+        if entry.name in WIDTH_FROM_ALPHA:
+            value = WIDTH_FROM_ALPHA[entry.name](alpha * 0.3**rank)
+        elif entry.name in DIFFUSE_PARAMETERS and index == diffuse_lobe:
+            value = np.pi * features.diffuse if entry.name in lobe.per_channel else np.pi * features.diffuse.mean()
+        elif entry.name == "f0":
+            value = features.f0
+        else:
+            continue
+        x = _with_value(x, entry, _interior(value, (entry.lower, entry.upper)))
+    return x
+
+
+def _affine_scales(layout: Layout, x: np.ndarray, geometry) -> list:
+    """The entries of per-channel parameters with lower bound 0 in which f is affine at x."""
+    maybe = [e for e in layout.entries
+             if e.lower == 0.0 and e.name in layout.lobe_classes[layout.labels.index(e.label)].per_channel]
+    if not maybe:
+        return []
+    probes = np.stack([_with_value(x, e, v) for e in maybe for v in (0.0, 0.5, 1.0)])
+    at = np.asarray(_batched_eval(layout)(jnp.asarray(probes), geometry)).reshape((len(maybe), 3) + (-1,))
+    curvature = np.abs(at[:, 2] - 2.0 * at[:, 1] + at[:, 0]).max(axis=1)
+    span = np.maximum(np.abs(at[:, 2] - at[:, 0]).max(axis=1), 1e-300)
+    return [e for e, c, d in zip(maybe, curvature, span) if c <= _AFFINE_RTOL * d]
 
 
 def _scale_entries(model: LobeSum, geometry):
     """(lobe index, name) of per-channel parameters with lower bound 0 in which f is affine."""
-    found = []
-    for index, lobe in enumerate(model.lobes):
-        for name, (lo, hi) in lobe.bounds.items():
-            if name not in lobe.per_channel or lo != 0.0:
-                continue
-            at = [np.asarray(_evaluate(_set(model, index, name, v), geometry)) for v in (0.0, 0.5, 1.0)]
-            curvature = np.abs(at[2] - 2.0 * at[1] + at[0]).max()
-            if curvature <= _AFFINE_RTOL * max(np.abs(at[2] - at[0]).max(), 1e-300):
-                found.append((index, name))
-    return found
+    layout = Layout.of(model)
+    return [(layout.labels.index(e.label), e.name) for e in _affine_scales(layout, layout.physical_vector(model), geometry)]
 
 
-def _solve_scales(model: LobeSum, entries, geometry, y, sqrt_weight) -> LobeSum:
-    """Bounded linear least squares for the affine scale parameters, channel by channel."""
-    zero = model
-    for index, name in entries:
-        zero = _set(zero, index, name, 0.0)
-    base = np.asarray(_evaluate(zero, geometry))
-    columns = [np.asarray(_evaluate(_set(zero, index, name, 1.0), geometry)) - base for index, name in entries]
-    n_channels = y.shape[1]
-    solved = np.zeros((len(entries), n_channels))
-    lower = np.array([model.lobes[i].bounds[n][0] for i, n in entries], dtype=float)
-    upper = np.array([np.inf if model.lobes[i].bounds[n][1] is None else model.lobes[i].bounds[n][1]
-                      for i, n in entries], dtype=float)
-    for c in range(n_channels):
-        design = np.stack([col[:, c] for col in columns], axis=1) * sqrt_weight[:, c:c + 1]
-        rhs = (y[:, c] - base[:, c]) * sqrt_weight[:, c]
-        if not np.any(design):
-            continue
-        solved[:, c] = scipy.optimize.lsq_linear(design, rhs, bounds=(lower, upper)).x
-    for k, (index, name) in enumerate(entries):
-        model = _set(model, index, name, _interior(solved[k], model.lobes[index].bounds[name]))
-    return model
+def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, sqrt_weight) -> np.ndarray:
+    """The estimates (W, P) with their affine scale entries solved for by bounded linear least
+    squares, channel by channel."""
+    zeros = estimates.copy()
+    for entry in entries:
+        zeros[:, entry.start:entry.start + entry.size] = 0.0
+    probes = [zeros] + [np.stack([_with_value(z, entry, 1.0) for z in zeros]) for entry in entries]
+    at = np.asarray(_batched_eval(layout)(jnp.asarray(np.concatenate(probes)), geometry))
+    at = at.reshape((len(probes), len(estimates)) + at.shape[1:])
+    base, columns = at[0], at[1:] - at[0]
+    lower = np.array([e.lower for e in entries], dtype=float)
+    upper = np.array([np.inf if e.upper is None else e.upper for e in entries], dtype=float)
+    solved = estimates.copy()
+    for w in range(len(estimates)):
+        scales = np.zeros((len(entries), y.shape[1]))
+        for c in range(y.shape[1]):
+            design = columns[:, w, :, c].T * sqrt_weight[:, c:c + 1]
+            if np.any(design):
+                rhs = (y[:, c] - base[w, :, c]) * sqrt_weight[:, c]
+                scales[:, c] = scipy.optimize.lsq_linear(design, rhs, bounds=(lower, upper)).x
+        for k, entry in enumerate(entries):
+            solved[w] = _with_value(solved[w], entry, _interior(scales[k], (entry.lower, entry.upper)))
+    return solved
 
 
 @functools.partial(jax.jit, static_argnums=3)
@@ -248,13 +276,11 @@ def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features:
     has_width = any(name in WIDTH_FROM_ALPHA for lobe in start.lobes for name in lobe.bounds)
     widths = [features.alpha * f for f in (1.0, 1.0 / 3.0, 3.0)] + list(ROUGHNESS_GRID) if has_width else [features.alpha]
     widths = sorted({float(np.clip(a, 1e-3, 1.0)) for a in widths}, key=lambda a: abs(np.log(a / features.alpha)))
-    entries = _scale_entries(_with_estimates(start, features, widths[0]), geometry)
-    models = [start] if keep_start else []
-    for alpha in widths:
-        estimate = _with_estimates(start, features, alpha)
-        models.append(_solve_scales(estimate, entries, geometry, y, sqrt_weight) if entries else estimate)
-    if not keep_start:
-        models.append(start)
-    us = [np.asarray(layout.compiled_to_unconstrained(m)) for m in models[:N_CANDIDATES]]
-    us += [us[-1]] * (N_CANDIDATES - len(us))
-    return np.stack(us)
+    estimates = np.stack([_with_estimates(layout, start, features, alpha) for alpha in widths])
+    entries = _affine_scales(layout, estimates[0], geometry)
+    if entries:
+        estimates = _solve_scales(layout, estimates, entries, geometry, y, sqrt_weight)
+    start_x = layout.physical_vector(start)[None]
+    xs = np.concatenate([start_x, estimates] if keep_start else [estimates, start_x])[:N_CANDIDATES]
+    xs = np.concatenate([xs, np.repeat(xs[-1:], N_CANDIDATES - len(xs), axis=0)])
+    return np.asarray(_batched_unconstrained(layout)(jnp.asarray(xs)))

@@ -111,10 +111,26 @@ class Layout:
 
     def to_model(self, u) -> LobeSum:
         """Physical model from the unconstrained vector; jit-safe (no checks)."""
+        return self._assemble(lambda e: e.physical(jax.lax.dynamic_slice_in_dim(u, e.start, e.size).reshape(e.shape)))
+
+    def physical_vector(self, model: LobeSum) -> np.ndarray:
+        """The model's physical values, flat in this layout's order (numpy)."""
+        return np.concatenate([np.ravel(np.asarray(getattr(model.lobes[self.labels.index(e.label)], e.name), float))
+                               for e in self.entries])
+
+    def from_physical(self, x) -> LobeSum:
+        """The model whose physical values are the flat x (this layout's order); jit-safe."""
+        return self._assemble(lambda e: jax.lax.dynamic_slice_in_dim(x, e.start, e.size).reshape(e.shape))
+
+    def unconstrained_of_physical(self, x):
+        """The unconstrained vector of the flat physical values x; jit-safe."""
+        return jnp.concatenate([e.unconstrained(jax.lax.dynamic_slice_in_dim(x, e.start, e.size))
+                                for e in self.entries])
+
+    def _assemble(self, value_of) -> LobeSum:
         values: dict[str, dict] = {label: {} for label in self.labels}
         for e in self.entries:
-            piece = jax.lax.dynamic_slice_in_dim(u, e.start, e.size).reshape(e.shape)
-            values[e.label][e.name] = e.physical(piece)
+            values[e.label][e.name] = value_of(e)
         lobes = tuple(cls(**values[label]) for cls, label in zip(self.lobe_classes, self.labels))
         return LobeSum(lobes, self.labels, self.spec)
 
