@@ -9,8 +9,11 @@ The baseline is MINPACK Levenberg-Marquardt (method='lm') with its finite-differ
 Jacobian, from the same generic start, on the same unconstrained parameters, minimising the
 same residuals (the log metric under the sample measure).  Its residual function is fitbrdf's
 model compiled with jax.jit, which is faster than the numpy a hand-written fit would use, so
-the ratio is, if anything, in scipy's favour.  fitbrdf is timed warm (best of --repeats after
-one fit that compiles), the baseline once.  --real fits a measured material of
+the ratio is, if anything, in scipy's favour; its geometry is computed once, outside its
+timing.  fitbrdf gets the samples as read, as `fitbrdf fit` does, and drops the invalid ones
+itself; the baseline gets the valid ones.  fitbrdf is timed warm (best of --repeats after one
+fit that compiles; the later fits reuse the geometry kept from it, as every later file of a
+MERL grid does), the baseline once.  --real fits a measured material of
 ../shared/realdata written as a full MERL-format file (synthetic data without noise has a
 loss of zero at the truth, which says little about "equal or better loss").
 """
@@ -60,14 +63,15 @@ def main():
             path = os.path.join(tmp, "real.binary")
             nbrdf.write_merl(nbrdf.load(os.path.join(os.path.dirname(ROOT), "shared", "realdata", args.real + ".h5")),
                              path)
-            samples = read_samples(path).only_valid()
+            samples = read_samples(path)
     elif args.grid == "full":
         truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
         table = MerlTable.from_function(lambda wi, wo: np.asarray(truth_model(wi, wo)))
-        samples = table.to_samples().only_valid()
+        samples = table.to_samples()
     else:
         truth_model = material_model(load_manifest(os.path.join(ROOT, "data_synthetic", "manifest.json"))[args.material])
         samples = synthesize(truth_model, tuple(int(v) for v in args.grid.split(",")))
+    valid = samples.only_valid()
 
     ours = {}
     for preset in presets:
@@ -80,12 +84,12 @@ def main():
         ours[preset] = (min(times), result)
     exact = fit(samples, args.model, preset="exact")
 
-    start = make_model(args.model, n_channels=samples.n_channels)
+    start = make_model(args.model, n_channels=valid.n_channels)
     layout = Layout.of(start)
     metric = METRICS["log"]
-    geometry = local_geometry(jnp.asarray(samples.wi), jnp.asarray(samples.wo))
-    prepared = metric.prepare(jnp.asarray(samples.value), geometry.cos_i)
-    scale = residual_scale(jnp.asarray(samples.weight), samples.n_channels)[:, None]
+    geometry = local_geometry(jnp.asarray(valid.wi), jnp.asarray(valid.wo))
+    prepared = metric.prepare(jnp.asarray(valid.value), geometry.cos_i)
+    scale = residual_scale(jnp.asarray(valid.weight), valid.n_channels)[:, None]
 
     @jax.jit
     def residuals(u):
@@ -101,7 +105,8 @@ def main():
 
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}, "
           f"jax {jax.__version__}, scipy {scipy.__version__}")
-    print(f"data: {args.real or args.material}, {samples.n} samples x {samples.n_channels} channels, model {args.model}, log metric")
+    print(f"data: {args.real or args.material}, {valid.n} valid samples x {valid.n_channels} channels, model {args.model}, "
+          "log metric")
     print(f"scipy least_squares lm (finite differences): {theirs:.2f} s, log error {their_loss:.10g}, "
           f"{baseline.nfev} evaluations, status {baseline.status}")
     print(f"fitbrdf exact preset: log error {exact.loss_value:.10g}")

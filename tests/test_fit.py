@@ -320,3 +320,106 @@ def test_every_fit_reports_its_largest_albedo_and_where(small_plastic):
     np.testing.assert_allclose(result.albedo["max_albedo"], rho.max(axis=0), rtol=1e-4)
     np.testing.assert_allclose(result.albedo["theta_deg"], np.degrees(theta[rho.argmax(axis=0)]))
     assert not result.albedo["constrained"] and "albedo   max" in result.summary()
+
+
+def test_physical_vectors_map_to_the_model_and_its_unconstrained_vector():
+    # The candidates are built as flat physical vectors (fitbrdf.fit.init); one layout holds a
+    # lobe of every registered kind, so every parameter map is covered.
+    model = make_model("+".join(sorted(LOBES)), n_channels=3)
+    layout = Layout.of(model)
+    x = layout.physical_vector(model)
+    assert x.shape == (layout.size,)
+    back = jax.jit(layout.from_physical)(jnp.asarray(x)).params()
+    for name, value in model.params().items():
+        np.testing.assert_array_equal(np.asarray(back[name]), np.asarray(value))
+    np.testing.assert_allclose(np.asarray(jax.jit(layout.unconstrained_of_physical)(jnp.asarray(x))),
+                               np.asarray(layout.compiled_to_unconstrained(model)), rtol=1e-15, atol=0)
+
+
+def test_newton_step_leaves_out_directions_without_positive_curvature():
+    from fitbrdf.fit.solve import _newton_step
+
+    rotation, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))
+    curvature = rotation @ np.diag([4.0, -1.0, 0.0]) @ rotation.T
+    gradient = rotation @ np.array([2.0, 5.0, 7.0])
+    np.testing.assert_allclose(rotation.T @ _newton_step(curvature, gradient), [-0.5, 0.0, 0.0], atol=1e-12)
+
+
+def test_the_polish_goes_on_where_the_errors_pass_finds_a_decrease_other_than_predicted():
+    # fitbrdf.fit.solve._newton_steps on r.r = 1 + u^2 + c u^3 with exact Newton steps from
+    # u = 0.01 (a gain of 1e-4 of r.r, checked by the errors' pass alone): on a quadratic (c = 0)
+    # the step's measured decrease is the predicted one and it is the last; with c = 3 the
+    # decrease differs from the prediction by 2.6e-6 and the polish takes a second step.
+    from fitbrdf.fit.solve import _newton_steps
+
+    def run(c):
+        gradient_passes = []
+
+        def stats_at(u):
+            gradient_passes.append(float(u[0]))
+            v = float(u[0])
+            return {"loss": np.sqrt(1.0 + v * v + c * v**3), "gradient": np.array([v + 1.5 * c * v * v]),
+                    "hessian": np.array([[1.0 + 3.0 * c * v]])}
+
+        def final_at(u):
+            v = float(u[0])
+            return {"loss": np.sqrt(1.0 + v * v + c * v**3), "errors": {}, "at": u}
+
+        u, _, steps, why = _newton_steps(stats_at, jnp.asarray([0.01]), 1e-9, 1e-30, final_at)
+        return abs(float(u[0])), len(gradient_passes), steps, why
+
+    assert run(0.0) == (0.0, 1, 1, "converged")
+    u, passes, steps, why = run(3.0)
+    assert (passes, steps, why) == (2, 2, "converged") and u < 1e-5
+
+
+def test_the_subset_stage_reaches_the_optimum_levenberg_marquardt_reaches(monkeypatch):
+    # The subset stage takes Newton's iterations with the scout's Hessian, and hands over to
+    # Levenberg-Marquardt where they do not converge; with no iterations allowed, LM does it all.
+    from fitbrdf.fit import solve
+
+    entry = MATERIALS["plastic"]
+    samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=2)
+    newton = fit(samples, entry["model"], "log", preset="fast", energy=False)
+    monkeypatch.setattr(solve, "SUBSET_NEWTON_MAX_ITERATIONS", 0)
+    damped = fit(samples, entry["model"], "log", preset="fast", energy=False)
+    assert newton.stages[1]["stage"] == damped.stages[1]["stage"] == "subset"
+    assert newton.stages[1]["status"] == damped.stages[1]["status"] == "successful"
+    assert (newton.stages[1]["solver"], damped.stages[1]["solver"]) == ("newton", "newton, then lm")
+    assert newton.stages[1]["loss_value"] == pytest.approx(damped.stages[1]["loss_value"], rel=1e-9)
+    assert newton.loss_value == pytest.approx(damped.loss_value, rel=1e-12)
+
+
+def test_read_only_directions_keep_their_geometry_for_the_next_fit():
+    # A MERL file's samples share one read-only grid: the geometry of the fit on every sample is
+    # kept for the next fit (fitbrdf.fit.solve._KeptGeometry), also for a file with a few bins
+    # marked missing (their rows get zero weight, whatever value they hold), and the fits agree
+    # with fits whose directions are fresh, writeable arrays.
+    import dataclasses
+
+    from fitbrdf.fit import solve
+    from fitbrdf.io.samples import freeze
+
+    entry = MATERIALS["plastic"]
+    samples = synthesize(material_model(entry), (24, 24, 48), noise=0.02, seed=4)
+    shared = dataclasses.replace(samples, wi=freeze(samples.wi.copy()), wo=freeze(samples.wo.copy()))
+    first = fit(shared, entry["model"], "log", energy=False)
+    kept = solve._KeptGeometry._kept
+    assert kept is not None and kept[0]() is shared.wi and kept[3].size == shared.n_valid
+    again = fit(shared, entry["model"], "log", energy=False)
+    assert again.loss_value == first.loss_value and solve._KeptGeometry._kept is kept
+
+    valid, value = shared.valid.copy(), shared.value.copy()
+    missing = np.random.default_rng(5).choice(np.flatnonzero(valid), 40, replace=False)
+    valid[missing], value[missing] = False, np.nan
+    holes = dataclasses.replace(shared, value=value, valid=valid)
+    with_holes = fit(holes, entry["model"], "log", energy=False)
+    assert solve._KeptGeometry._kept is kept  # reused, not replaced
+    fresh = fit(dataclasses.replace(holes, wi=holes.wi.copy(), wo=holes.wo.copy()), entry["model"], "log",
+                energy=False)
+    assert with_holes.converged and fresh.converged and with_holes.n_samples == fresh.n_samples
+    assert with_holes.loss_value == pytest.approx(fresh.loss_value, rel=1e-9)
+    for name, v in fresh.params().items():
+        np.testing.assert_allclose(with_holes.params()[name], v, rtol=1e-6)
+    for name, v in fresh.metrics.items():
+        assert with_holes.metrics[name] == pytest.approx(v, rel=1e-9), name

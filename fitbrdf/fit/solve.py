@@ -15,6 +15,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import time
+import weakref
 
 import equinox as eqx
 import jax
@@ -23,7 +24,7 @@ import numpy as np
 
 from ..errors import DataError, FitbrdfError, UnknownNameError
 from ..geometry import LocalGeometry, local_geometry
-from ..io.samples import Samples
+from ..io.samples import Samples, is_frozen
 from ..models import LobeSum, make_model
 from . import constraints, init, lm, lobes, uncertainty
 from .losses import METRICS, get_metric, residual_scale
@@ -44,20 +45,38 @@ _STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonlinear_diverge
                  "singular", "breakdown", "stagnation", "max_steps_reached")
 # A scout stage that is not the last only chooses the basin and the start of the next stage.
 EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
-# After a subset stage has converged to the requested tolerance, the polish on every sample
-# starts within sampling error of its optimum, and its Gauss-Newton steps (with the subset's
-# J^T J) shrink what is left to gain about thirtyfold each (measured paint: predicted decreases
-# of r.r 1.2e-4, 1.1e-7, 4.1e-9, 1.5e-10 of r.r).  A step predicted to gain less than
-# FINAL_STEP_RTOL of r.r is the last: it is taken and checked by the pass that computes every
-# metric's error, which the fit needs anyway, so it costs no gradient pass.
+# After a subset stage has converged, the polish on every sample starts within sampling error
+# of its optimum.  Its steps (_SubsetCurvature.step) take the full set's gradient, and from
+# the subset its Hessian of r.r / 2 and the rest of its loss along the step.  Gauss-Newton's
+# J^T J leaves out the residuals' own curvature, which measured data, that no model fits
+# exactly, do not: on paint each Gauss-Newton step shrank what was left to gain thirtyfold
+# (r.r 2.5e-5 above the optimum, 6.3e-7 after one step, 2.1e-8 after two); this step left
+# 1e-10.  A step predicted to gain at most NEWTON_FINAL_RTOL of r.r is checked by the pass that
+# computes every metric's error, which the fit needs anyway, and is the last if that pass finds
+# the decrease predicted (_newton_steps).  Over 16 real materials at full MERL resolution the
+# default preset then ended within 4e-10 of the exact preset's loss (1-3 steps), where two to
+# five Gauss-Newton steps had ended up to 9e-8 above it.
 POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-9, 1e-8, 5
-FINAL_STEP_RTOL = 1e-6
+NEWTON_FINAL_RTOL = 1e-3
+# What a polish step leaves to gain was up to six times its estimate (_newton_steps).
+GAP_ESTIMATE_MARGIN = 10.0
+# The fixed-point iterations of a polish step stop once the next would change its predicted
+# decrease by less than CORRECTED_RTOL of it.
+CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 # The energy stage re-solves on the scout's samples with penalty residuals, from the fit
 # scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
 # the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
 # data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
 # constrained optimum is far away and LM walks slowly along the bound; 64 steps cap that.
 ENERGY_MAX_STEPS = 64
+# The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
+# forward-mode Jacobian of the subset (23 ms of 65,536 samples), Newton's iterations with the
+# scout's Hessian a reverse-mode gradient (4 ms): measured from the scout's optimum to the
+# subset's (to rtol 1e-10), paint 3 iterations against 5 LM steps (95 ms), bluebook 4 against
+# 9, acrylic felt 6 against 5.  Where the scout's optimum is too far for that Hessian (amber
+# citrine: the loss rose again after 6 iterations), Levenberg-Marquardt takes over from the
+# lowest loss reached.
+SUBSET_NEWTON_MAX_ITERATIONS = 8
 
 
 def _bucket(n: int) -> int:
@@ -116,16 +135,20 @@ class _Selection:
         return self.samples.select(self.index[picks]).with_weight(block_weight)
 
 
-def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
-    """a[rows] as dtype in a new 64-byte-aligned buffer, which JAX on the CPU takes without a
-    copy (0.1 ms, against 26 ms for a MERL file's 35 MB in numpy's 16-byte alignment)."""
+def _aligned_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised array in a new 64-byte-aligned buffer, which JAX on the CPU takes
+    without a copy (0.1 ms, against 26 ms for a MERL file's 35 MB in numpy's 16-byte alignment)."""
     dtype = np.dtype(dtype)
-    shape = (rows.size,) + a.shape[1:]
     count = int(np.prod(shape, dtype=int))
     raw = np.empty(count * dtype.itemsize + 64, np.uint8)
     offset = -raw.ctypes.data % 64
-    out = raw[offset:offset + count * dtype.itemsize].view(dtype).reshape(shape)
-    if a.dtype == dtype:
+    return raw[offset:offset + count * dtype.itemsize].view(dtype).reshape(shape)
+
+
+def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
+    """a[rows] as dtype, 64-byte aligned (`_aligned_empty`)."""
+    out = _aligned_empty((rows.size,) + a.shape[1:], dtype)
+    if a.dtype == out.dtype:
         np.take(a, rows, axis=0, out=out)
     else:
         out[...] = a[rows]
@@ -135,18 +158,79 @@ def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
 _GATHERS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-gather")
 
 
+class _KeptGeometry:
+    """The geometry of the last problem built on read-only directions, for the next one.
+
+    Every MERL file's samples share one read-only grid (fitbrdf.io.merl), and the valid bins
+    of most files are the same: those above the horizon.  Gathering wi and wo and computing
+    the geometry of a MERL file's 1.1 million pairs took most of the 65-120 ms of building its
+    problem, for every file of a batch and every fit of a notebook.  A problem on rows that
+    the kept ones include, but for at most 1/16 of them (a file with a few bins marked
+    missing), reuses the geometry and gives the other rows zero weight and value.
+    """
+
+    MAX_UNUSED = 1.0 / 16.0
+    _kept = None  # (weak references to wi and wo, dtype, rows (sorted), geometry of the padded rows)
+
+    @classmethod
+    def find(cls, samples: Samples, rows: np.ndarray, dtype):
+        """(rows kept, geometry, positions of `rows` in the rows kept or None where they are
+        all of them), or None."""
+        kept = cls._kept
+        if kept is None:
+            return None
+        wi_ref, wo_ref, kept_dtype, kept_rows, geometry = kept
+        if wi_ref() is not samples.wi or wo_ref() is not samples.wo or kept_dtype != dtype:
+            return None
+        if rows.size == kept_rows.size:
+            return (kept_rows, geometry, None) if np.array_equal(rows, kept_rows) else None
+        if not kept_rows.size * (1.0 - cls.MAX_UNUSED) <= rows.size < kept_rows.size:
+            return None
+        where = np.minimum(np.searchsorted(kept_rows, rows), kept_rows.size - 1)
+        return (kept_rows, geometry, where) if np.array_equal(kept_rows[where], rows) else None
+
+    @classmethod
+    def keep(cls, samples: Samples, rows: np.ndarray, dtype, geometry: LocalGeometry) -> None:
+        if is_frozen(samples.wi) and is_frozen(samples.wo) and np.all(rows[1:] > rows[:-1]):
+            cls._kept = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, rows, geometry)
+
+
 def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
+    kept = _KeptGeometry.find(samples, rows, dtype) if isinstance(stage, _Selection) else None
+    if kept is not None:
+        kept_rows, geometry, where = kept
+        padded = np.concatenate([kept_rows, np.full(_bucket(kept_rows.size) - kept_rows.size, kept_rows[0])])
+        if where is None:
+            weight, value = _GATHERS.map(lambda a: _aligned_rows(a, padded, dtype), (samples.weight, samples.value))
+            weight[kept_rows.size:] = 0.0
+        else:
+            weight, value = (_aligned_empty(shape, dtype) for shape in ((padded.size,), (padded.size, samples.n_channels)))
+            weight[...], value[...] = 0.0, 0.0
+            weight[where], value[where] = samples.weight[rows], samples.value[rows]
+        value = jax.device_put(value)
+        prepared, scale = _data_terms(value, jax.device_put(weight), geometry.cos_i, metric_name)
+        return _Problem(geometry, value, prepared, scale)
     n = rows.size
-    rows = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
+    padded = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
     # Two threads: numpy's gathers release the GIL, and a MERL file's took 35 ms on one core, 22 on two.
-    weight, wi, wo, value = _GATHERS.map(lambda a: _aligned_rows(a, rows, dtype),
+    weight, wi, wo, value = _GATHERS.map(lambda a: _aligned_rows(a, padded, dtype),
                                          (samples.weight, samples.wi, samples.wo, samples.value))
     weight[n:] = 0.0
     wi, wo, value = (jax.device_put(a) for a in (wi, wo, value))
     geometry, prepared, scale = _derived(wi, wo, value, jax.device_put(weight), metric_name)
     # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
-    return _Problem(geometry._replace(wi=wi, wo=wo), value, prepared, scale)
+    geometry = geometry._replace(wi=wi, wo=wo)
+    if isinstance(stage, _Selection):
+        _KeptGeometry.keep(samples, rows, dtype, geometry)
+    return _Problem(geometry, value, prepared, scale)
+
+
+def _prepared_and_scale(value, weight, cos_i, metric_name: str):
+    return {metric_name: METRICS[metric_name].prepare(value, cos_i)}, residual_scale(weight, value.shape[1])
+
+
+_data_terms = jax.jit(_prepared_and_scale, static_argnums=3)
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -156,8 +240,7 @@ def _derived(wi, wo, value, weight, metric_name: str):
     minimised metric's data are prepared: preparing all four wrote 200 MB more per MERL file,
     which took longer than preparing the other three in the one pass that uses them."""
     geometry = local_geometry(wi, wo)
-    prepared = {metric_name: METRICS[metric_name].prepare(value, geometry.cos_i)}
-    return geometry._replace(wi=None, wo=None), prepared, residual_scale(weight, value.shape[1])
+    return (geometry._replace(wi=None, wo=None), *_prepared_and_scale(value, weight, geometry.cos_i, metric_name))
 
 
 def _scaled_difference(f, problem: _Problem, metric_name: str):
@@ -199,11 +282,11 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         return jnp.concatenate([data_residuals(u, problem), penalty(u)])
 
     def solve_lm(u0, problem):
-        """(u, status, steps, loss, J^T J at u); the optimistix solvers give NaN for J^T J."""
-        u, status, steps, sum_sq, normal = lm.solve(
+        """(u, status, steps, loss)."""
+        u, status, steps, sum_sq, _ = lm.solve(
             lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
             layout.bend, u0, max_steps, rtol, atol)
-        return u, status, steps, jnp.sqrt(sum_sq), normal
+        return u, status, steps, jnp.sqrt(sum_sq)
 
     def solve_optimistix(u0, problem):
         import optimistix as optx
@@ -225,7 +308,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
             sol = optx.least_squares(scaled, solver, u0 / scale, args=problem, max_steps=max_steps, throw=False)
         u = scale * sol.value
         r = residuals(u, problem)
-        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r)), jnp.full((u.size,) * 2, jnp.nan)
+        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r))
 
     def loss(u, problem):
         r = residuals(u, problem)
@@ -236,6 +319,12 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         "losses": jax.jit(jax.vmap(loss, in_axes=(0, None))),
         "residuals": data_residuals,
     }
+
+
+def _map_derivatives(layout: Layout, u):
+    """dx/du of every parameter's map to its physical value, at u."""
+    return jnp.concatenate([jax.vmap(jax.grad(e.physical))(jax.lax.dynamic_slice_in_dim(u, e.start, e.size))
+                            for e in layout.entries])
 
 
 @functools.lru_cache(maxsize=64)
@@ -251,12 +340,33 @@ def _compiled_report(layout: Layout, metric_name: str):
                     "meat": (jac * (r * r)[:, None]).T @ jac}
 
         sums = lm.sum_over_blocks(block_sums, problem)
-        derivative = jnp.concatenate([
-            jax.vmap(jax.grad(e.physical))(jax.lax.dynamic_slice_in_dim(u, e.start, e.size))
-            for e in layout.entries])
-        return {"loss": jnp.sqrt(sums.pop("sum_sq")), **sums, "derivative": derivative}
+        return {"loss": jnp.sqrt(sums.pop("sum_sq")), **sums, "derivative": _map_derivatives(layout, u)}
 
     return report
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_curvature(layout: Layout, metric_name: str):
+    residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
+
+    @jax.jit
+    def curvature(u, problem):
+        """At u: the Hessian of r.r / 2, J^T J and J^T diag(r^2) J, from one forward-mode pass
+        over the reverse-mode gradient J^T r (its tangents are the Hessian's columns, the
+        residuals' are J's), and the maps' derivatives."""
+        def block_sums(block):
+            def gradient_and_residuals(v):
+                r, pullback = jax.vjp(lambda w: residuals(w, block), v)
+                return (pullback(r)[0], r), r
+
+            (hessian, jac), r = jax.jacfwd(gradient_and_residuals, has_aux=True)(u)
+            return {"hessian": hessian, "normal": jac.T @ jac, "meat": (jac * (r * r)[:, None]).T @ jac}
+
+        sums = lm.sum_over_blocks(block_sums, problem)
+        sums["hessian"] = 0.5 * (sums["hessian"] + sums["hessian"].T)
+        return {**sums, "derivative": _map_derivatives(layout, u)}
+
+    return curvature
 
 
 @functools.lru_cache(maxsize=64)
@@ -292,72 +402,150 @@ def _errors(model: LobeSum, problem: _Problem):
 class _SubsetCurvature:
     """Statistics of a full sample set whose curvature comes from its stratified subset.
 
-    J^T J is an integral over the sample measure, and the subset's weighted sum estimates it
-    to sampling error (65,536 strata: a fraction of a percent), at a sixteenth of the cost of
-    the Jacobian of a MERL file.  The errors and the gradient are always the full set's.
-    J^T diag(r^2) J carries the measure squared: a subset weight stands for a whole block, so
-    the subset's is rescaled by sum(w^2) over all samples / sum(W^2) over the subset's.
+    J^T J and the Hessian of r.r / 2 are integrals over the sample measure, and the subset's
+    weighted sums estimate them to sampling error (65,536 strata of paint: the Hessian to
+    0.2%), at a small part of the cost of the passes over every sample of a MERL file.  The
+    errors and the gradient are always the full set's.  J^T diag(r^2) J carries the measure
+    squared: a subset weight stands for a whole block, so the subset's is rescaled by
+    sum(w^2) over all samples / sum(W^2) over the subset's.
     """
 
-    def __init__(self, report, full_pass, full_problem, subset_problem, full_weight, subset_weight,
-                 start_normal=None):
-        self.report, self.full_pass = report, full_pass
-        self.full_problem, self.subset_problem = full_problem, subset_problem
+    def __init__(self, curvature, full_pass, problems: dict, full_weight, subset_weight):
+        self.curvature, self.full_pass, self.problems = curvature, full_pass, problems
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
-        # The subset solve ends with J^T J at its optimum, where the polish starts; every step
-        # of the polish uses it (its steps are within sampling error: on measured paint they
-        # shrank what is left to gain thirtyfold each, as with the subset's J^T J at each step).
-        known = start_normal is not None and np.all(np.isfinite(np.asarray(start_normal)))
-        self.start_normal = start_normal if known else None
+        self.latest = None  # the subset's statistics where `stats` last computed them
 
     def stats(self, u):
-        """The full set's loss and gradient, and J^T J: the subset solve's where it gave one,
-        else the subset's at u (with J^T diag(r^2) J and the maps' derivatives)."""
-        full = self.full_pass(u, self.full_problem)
-        if self.start_normal is not None:
-            return {"loss": full["loss"], "gradient": full["gradient"], "normal": self.start_normal}
-        return {"loss": full["loss"], "gradient": full["gradient"], **self.uncertainty(u)}
+        """The full set's loss and gradient, and the subset's Hessian, J^T J, J^T diag(r^2) J
+        and the maps' derivatives at u."""
+        full = self.full_pass(u, self.problems["polish"])
+        self.latest = self.uncertainty(u)
+        return {"loss": full["loss"], "gradient": full["gradient"], **self.latest}
 
     def uncertainty(self, u):
-        """What the standard errors need at u: J^T J, J^T diag(r^2) J and the maps' derivatives."""
-        curvature = self.report(u, self.subset_problem)
-        return {"normal": curvature["normal"], "meat": self.meat_factor * curvature["meat"],
-                "derivative": curvature["derivative"]}
+        """The subset's curvature at u: the Hessian, and what the standard errors need (J^T J,
+        J^T diag(r^2) J and the maps' derivatives)."""
+        curvature = self.curvature(u, self.problems["subset"])
+        return {**curvature, "meat": self.meat_factor * curvature["meat"]}
+
+    def step(self, u, stats):
+        """(delta, the predicted decrease of r.r): the full set's step from u, with the subset
+        standing in for its loss beyond the gradient.
+
+        A Newton step is exact for a quadratic loss only: on measured data (bluebook,
+        cardboard, amber citrine) one step from the subset's optimum left 1e-7 to 1e-5 of r.r
+        to gain, where the Hessian's sampling error alone would leave 1e-10.  This step
+        minimises instead the subset's loss corrected to the full set's gradient at u,
+            r.r_subset(u + delta) / 2 + (g_full(u) - g_subset(u)) . delta,
+        by fixed-point iterations with the subset's Hessian at u, a gradient pass over the
+        subset each: the subset's loss carries the curvature along the step and the terms
+        beyond it, to its sampling error.  The decrease it predicts is the corrected loss's."""
+        problem = self.problems["subset"]
+        gradient, hessian = np.asarray(stats["gradient"]), np.asarray(stats["hessian"])
+        at_u = self.full_pass(u, problem)
+        offset = gradient - np.asarray(at_u["gradient"])
+        base = float(at_u["loss"]) ** 2
+        delta = _newton_step(hessian, gradient)
+        for iteration in range(CORRECTED_MAX_ITERATIONS):
+            at = self.full_pass(jnp.asarray(np.asarray(u) + delta, u.dtype), problem)
+            predicted = base - float(at["loss"]) ** 2 - 2.0 * offset @ delta
+            residual = offset + np.asarray(at["gradient"])
+            correction = _newton_step(hessian, residual)
+            if not -residual @ correction > CORRECTED_RTOL * abs(predicted) or iteration + 1 == CORRECTED_MAX_ITERATIONS:
+                return delta, predicted
+            delta = delta + correction
 
 
-def _gauss_newton_steps(stats_at, u, rtol: float, atol: float, final_at=None):
-    """Gauss-Newton steps from u, each taken only if it lowers the loss, until the predicted
+def _newton_step(curvature: np.ndarray, gradient: np.ndarray) -> np.ndarray:
+    """-curvature^-1 gradient in the eigenvectors of a symmetric curvature, without the
+    directions whose eigenvalue is not positive (beyond rounding: at most 1e-12 of the
+    largest): a Hessian estimated from a subset has no reliable step there."""
+    eigenvalues, vectors = np.linalg.eigh(curvature)
+    keep = eigenvalues > 1e-12 * max(eigenvalues.max(initial=0.0), 0.0)
+    inverse = np.where(keep, 1.0 / np.where(keep, eigenvalues, 1.0), 0.0)
+    return -(vectors @ (inverse * (vectors.T @ gradient)))
+
+
+def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, problems: dict, rtol: float, atol: float):
+    """The subset stage from the scout's optimum u: (u, status, steps, loss, solver).  Newton's
+    iterations with the scout's Hessian at u, each taken only if it lowers the subset's loss,
+    until the predicted decrease is at most rtol of r.r (+ atol^2); Levenberg-Marquardt from
+    the lowest loss reached where an iteration does not lower it or SUBSET_NEWTON_MAX_ITERATIONS
+    do not converge (steps then counts both)."""
+    full_pass, problem = _compiled_full_pass(layout, metric_name), problems["subset"]
+    hessian = np.asarray(_compiled_curvature(layout, metric_name)(u, problems["scout"])["hessian"])
+    at, taken = full_pass(u, problem), 0
+    while taken < SUBSET_NEWTON_MAX_ITERATIONS:
+        sum_sq, gradient = float(at["loss"]) ** 2, np.asarray(at["gradient"])
+        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient))):
+            break
+        delta = _newton_step(hessian, gradient)
+        if -gradient @ delta <= rtol * sum_sq + atol**2:
+            return u, "successful", taken, float(at["loss"]), "newton"
+        trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
+        trial_at = full_pass(trial, problem)
+        if not float(trial_at["loss"]) ** 2 < sum_sq:
+            break
+        u, at, taken = trial, trial_at, taken + 1
+    u_new, result, steps, loss_value = compiled["solve"](u, problem)
+    u, status = _finite_or(u_new, u, _status_name(result))
+    return u, status, taken + int(steps), float(loss_value), "newton, then lm"
+
+
+def _newton_steps(stats_at, u, rtol: float, atol: float, final_at=None, step_at=None):
+    """Newton steps from u, each taken only if it lowers the loss, until the predicted
     decrease is below rtol of the loss (atol bounds the loss, an RMS, below which nothing is
     left to gain).  stats_at(u) gives the loss (the minimised metric's error), the gradient
-    J^T r and the curvature J^T J.
+    J^T r and the curvature: the Hessian of r.r / 2 where it gives one, else J^T J (then
+    these are Gauss-Newton steps).  step_at(u, stats), if given, gives the step and its
+    predicted decrease of r.r instead of the quadratic model's.
 
-    Two uses.  The polish after a subset stage (stats from _SubsetCurvature): the subset
-    optimum is within sampling error of the full one and so are the curvatures, so two steps
-    finish the job, the second checked by final_at.  The refinement after a damped solve on
-    every sample: Levenberg-Marquardt stops when one step changes the parameters and the loss
-    by less than its tolerances, and in a curved valley (ks, f0 and alpha on measured paint)
-    its damping keeps the steps that small short of the optimum: on paintedmetal the exact
-    preset stopped 2.2e-4 above the loss that the subset presets reached.
-    final_at(u), if given, gives the loss without the gradient: a step predicted to gain less
-    than FINAL_STEP_RTOL of the loss squared is then the last, checked by it alone.
+    Two uses.  The polish after a subset stage (_SubsetCurvature's stats and steps): the
+    subset optimum is within sampling error of the full one, and so is the step from it.  The
+    refinement after a damped solve on every sample (every sample's J^T J): Levenberg-Marquardt
+    stops when one step changes the parameters and the loss by less than its tolerances, and
+    in a curved valley (ks, f0 and alpha on measured paint) its damping keeps the steps that
+    small short of the optimum: on paintedmetal the exact preset stopped 2.2e-4 above the loss
+    that the subset presets reached.
+
+    final_at(u), if given, gives the loss without the gradient: a step predicted to gain at
+    most NEWTON_FINAL_RTOL of r.r is checked by it alone, and is the last if the decrease it
+    measures agrees with the prediction.  A step whose relative error in its predicted decrease
+    is e misses the optimum by about e times the step, which leaves e^2 times the decrease to
+    gain: (actual - predicted)^2 / actual.  That is an estimate, not a bound (an error of the
+    step across its direction changes the decrease little): measured after the first step on
+    paint, bluebook, amber citrine and noisy synthetic plastic (fast preset), 1.6e-11, 3.7e-9,
+    5.2e-8 and 9.4e-10 of r.r estimated, 1.0e-10, 3.8e-9, 5.9e-8 and 5.5e-9 left.  The step is
+    the last where GAP_ESTIMATE_MARGIN times the estimate is at most rtol of r.r; otherwise the
+    polish goes on from it.
     Returns (u, stats at u, steps, why it stopped: "converged", "no decrease", "nonfinite" or
     "max steps")."""
     stats = stats_at(u)
     for step in range(POLISH_MAX_STEPS):
         sum_sq = float(stats["loss"]) ** 2
-        gradient, normal = np.asarray(stats["gradient"]), np.asarray(stats["normal"])
-        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(normal))):
+        gradient = np.asarray(stats["gradient"])
+        curvature = np.asarray(stats["hessian"] if "hessian" in stats else stats["normal"])
+        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(curvature))):
             return u, stats, step, "nonfinite"  # overflowed residuals: nothing to step on
-        delta = -np.linalg.pinv(normal, rcond=1e-12, hermitian=True) @ gradient
-        predicted = -gradient @ delta
+        if step_at is None:
+            delta = _newton_step(curvature, gradient)
+            predicted = -gradient @ delta  # r.r's decrease under the quadratic model
+        else:
+            delta, predicted = step_at(u, stats)
         if not np.all(np.isfinite(delta)) or predicted <= rtol * sum_sq + atol**2:
             return u, stats, step, "converged"
         trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
-        if final_at is not None and predicted <= FINAL_STEP_RTOL * sum_sq:
+        if final_at is not None and predicted <= NEWTON_FINAL_RTOL * sum_sq:
             final = final_at(trial)
-            if float(final["loss"]) ** 2 < sum_sq:
+            trial_sum_sq = float(final["loss"]) ** 2
+            if not trial_sum_sq < sum_sq:
+                return u, stats, step, "no decrease"
+            actual = sum_sq - trial_sum_sq
+            if (actual - predicted) ** 2 / actual * GAP_ESTIMATE_MARGIN <= rtol * trial_sum_sq + atol**2:
                 return trial, final, step + 1, "converged"
-            return u, stats, step, "no decrease"
+            # The errors at trial stay known, should the next step find nothing to gain.
+            u, stats = trial, {**stats_at(trial), **final}
+            continue
         trial_stats = stats_at(trial)
         if not float(trial_stats["loss"]) ** 2 < sum_sq:
             return u, stats, step, "no decrease"
@@ -485,12 +673,15 @@ def fit(
             # starts on real paint).
             solved = [compiled["solve"](jnp.asarray(u0, dtype), problem) for u0 in chosen]
             losses = np.array([float(loss) if np.all(np.isfinite(np.asarray(u_k))) else np.inf
-                               for u_k, _, _, loss, _ in solved])
-            steps = [int(k) for _, _, k, _, _ in solved]
+                               for u_k, _, _, loss in solved])
+            steps = [int(k) for _, _, k, _ in solved]
             best = int(np.argmin(losses))
             u, status = _finite_or(solved[best][0], jnp.asarray(chosen[0], dtype), _status_name(solved[best][1]))
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
+        elif name == "subset" and solver == "lm":
+            u, status, steps, loss_value, used = _subset_solve(layout, metric.name, compiled, u, problems, rtol, atol)
+            record.update(iterations=steps, loss_value=loss_value, solver=used)
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
 
@@ -498,22 +689,27 @@ def fit(
                 errors = _errors(layout.compiled_to_model(u_at), problem)
                 return {"loss": errors[metric.name], "errors": errors, "at": u_at}
 
-            curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problem,
-                                         problems["subset"], stage.weight, subset.weight, last_normal)
-            u, stats, steps, why = _gauss_newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL),
-                                                       max(atol, POLISH_ATOL), final_at)
+            curvature = _SubsetCurvature(_compiled_curvature(layout, metric.name),
+                                         _compiled_full_pass(layout, metric.name), problems, stage.weight,
+                                         subset.weight)
+            u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL), max(atol, POLISH_ATOL),
+                                                 final_at, curvature.step)
+            if "meat" not in stats:
+                # The last step was checked by the errors' pass alone.  The standard errors take
+                # the subset's curvature from where that step started: it moved the parameters
+                # within the subset's sampling error, to which the subset estimates them anyway.
+                stats = {**curvature.latest, **stats}
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
-            record.update(iterations=steps, loss_value=float(stats["loss"]), solver="gauss-newton",
+            record.update(iterations=steps, loss_value=float(stats["loss"]), solver="newton",
                           curvature_samples=subset.n)
         else:
-            u_new, result, steps, loss_value, normal = compiled["solve"](u, problem)
+            u_new, result, steps, loss_value = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
-            last_normal = normal if u is u_new else None
             record.update(iterations=int(steps), loss_value=float(loss_value))
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
         # ran out of steps says so rather than being finished by other means.
         if index == len(stage_data) - 1 and curvature is None and status == "successful":
-            u, stats, refine_steps, why = _gauss_newton_steps(lambda u_at: report(u_at, problem), u, rtol, atol)
+            u, stats, refine_steps, why = _newton_steps(lambda u_at: report(u_at, problem), u, rtol, atol)
             record.update(refine_steps=refine_steps, refine_converged=why == "converged",
                           loss_value=float(stats["loss"]))
         record.update(status=status, time_s=time.perf_counter() - t_stage)
@@ -542,7 +738,7 @@ def fit(
         # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
         entries = init._scale_entries(fitted, problems["scout"].geometry)
         u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
-        u_new, result, steps, _, _ = compiled["solve"](u, problems["scout"])
+        u_new, result, steps, _ = compiled["solve"](u, problems["scout"])
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
