@@ -114,10 +114,11 @@ def test_fit_with_two_percent_noise_is_within_tolerance_and_three_standard_error
 
 
 def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
-    # The fast preset's polish takes J^T J and J^T diag(r^2) J from its 16,384-sample subset
-    # (fitbrdf.fit.solve._SubsetCurvature); the exact preset uses every sample's Jacobian.
-    # Measured here: losses equal to 4e-14 (the polish's last step checked by the errors' pass),
-    # standard errors within 2.2%; on a full MERL grid of noisy plastic (default preset) within 1.8%.
+    # The fast preset's polish takes its Hessian, J^T J and J^T diag(r^2) J from its
+    # 16,384-sample subset (fitbrdf.fit.solve._SubsetCurvature); the exact preset uses every
+    # sample's Jacobian.  Measured here: the fast preset's loss 2.8e-9 above the exact one's
+    # after one polish step (its tolerance, rtol 1e-7 of r.r, is 5e-8 of the loss), standard
+    # errors within 2.1%; on a full MERL grid of noisy plastic (default preset) within 1.8%.
     entry = MATERIALS["plastic"]
     samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=2)
     exact = fit(samples, entry["model"], "log", preset="exact", energy=False)
@@ -126,7 +127,7 @@ def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
         ("scout", 4096), ("subset", 1 << 14), ("polish", samples.n)]
     assert fast.stages[-1]["curvature_samples"] == 1 << 14
     assert exact.converged and fast.converged
-    assert abs(fast.loss_value / exact.loss_value - 1.0) < 1e-9
+    assert abs(fast.loss_value / exact.loss_value - 1.0) < 5e-8
     for key, se in exact.uncertainty["standard_errors"].items():
         ratio = np.asarray(fast.uncertainty["standard_errors"][key]) / np.asarray(se)
         assert np.all(np.abs(ratio - 1.0) < 0.1), (key, ratio)

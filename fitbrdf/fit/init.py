@@ -72,10 +72,11 @@ class Features:
 
 def _angles(samples: Samples):
     wi, wo = samples.wi, samples.wo
-    h = wi + wo
-    h = h / np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-300)
-    theta_h = np.arccos(np.clip(h[:, 2], -1.0, 1.0))
-    theta_d = np.arccos(np.clip(np.sum(wi * h, axis=-1), -1.0, 1.0))
+    total = wi + wo
+    length = np.sqrt(np.einsum("ij,ij->i", total, total))
+    # For unit wi and wo, wi . h = |wi + wo| / 2 (fitbrdf.geometry.LocalGeometry).
+    theta_h = np.arccos(np.clip(total[:, 2] / np.maximum(length, 1e-300), -1.0, 1.0))
+    theta_d = np.arccos(np.clip(0.5 * length, -1.0, 1.0))
     return theta_h, theta_d, wi[:, 2], wo[:, 2]
 
 

@@ -32,10 +32,11 @@ from .result import FitResult
 from .transforms import Layout
 
 PRESETS = {
-    # (size of the subset stage (None: none), number of starts solved in the scout stage)
-    "fast": (1 << 14, 2),
-    "default": (1 << 16, 3),
-    "exact": (None, 4),
+    # (size of the subset stage (None: none), number of starts solved in the scout stage, the
+    # polish's rtol on r.r after a subset stage: see POLISH_ATOL)
+    "fast": (1 << 14, 2, 1e-7),
+    "default": (1 << 16, 3, 1e-9),
+    "exact": (None, 4, None),
 }
 SCOUT_SIZE = 1 << 12
 SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
@@ -56,7 +57,10 @@ EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # the decrease predicted (_newton_steps).  Over 16 real materials at full MERL resolution the
 # default preset then ended within 4e-10 of the exact preset's loss (1-3 steps), where two to
 # five Gauss-Newton steps had ended up to 9e-8 above it.
-POLISH_RTOL, POLISH_ATOL, POLISH_MAX_STEPS = 1e-9, 1e-8, 5
+# The polish's tolerances bound the user's rtol and atol from below: the default preset's
+# rtol 1e-9 of r.r (5e-10 of the loss); the fast preset's 1e-7 (PRESETS), which on paint
+# takes one step (its loss 5.6e-9 above the exact preset's) where 1e-9 took two.
+POLISH_ATOL, POLISH_MAX_STEPS = 1e-8, 5
 NEWTON_FINAL_RTOL = 1e-3
 # What a polish step leaves to gain was up to six times its estimate (_newton_steps).
 GAP_ESTIMATE_MARGIN = 10.0
@@ -156,6 +160,8 @@ def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
 
 
 _GATHERS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-gather")
+# Builds of problems beside a fit's earlier stages (fit): one per fit, two fits at once in a batch.
+_BUILDS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-build")
 
 
 class _KeptGeometry:
@@ -636,7 +642,7 @@ def fit(
     solver = get_solver(solver)
     if preset not in PRESETS:
         raise UnknownNameError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
-    subset_size, preset_starts = PRESETS[preset]
+    subset_size, preset_starts, polish_rtol = PRESETS[preset]
     n_starts = max(1, min(int(n_starts or preset_starts), init.N_CANDIDATES))
     data = _prepare_data(samples, weights, cut_angle)
     user_start = isinstance(model, LobeSum)
@@ -658,11 +664,16 @@ def fit(
     report = _compiled_report(layout, metric.name)
     curvature = None  # a _SubsetCurvature once the polish takes the subset's
     problems = {}
+    # The last stage's problem (every sample) depends on the data alone: built beside the
+    # earlier stages, its gathers and compiled pass overlap their Python and small solves.
+    last_name, last_stage = stage_data[-1]
+    last_problem = _BUILDS.submit(_problem, last_stage, dtype, metric.name) if len(stage_data) > 1 else None
     for index, (name, stage) in enumerate(stage_data):
         compiled = _compiled(layout, metric.name, solver,
                              *_stage_tolerances(name, index == len(stage_data) - 1, max_steps, rtol, atol))
         t_stage = time.perf_counter()
-        problem = problems[name] = _problem(stage, dtype, metric.name)
+        problem = problems[name] = (last_problem.result() if last_problem is not None and name == last_name
+                                    else _problem(stage, dtype, metric.name))
         record = {"stage": name, "samples": stage.n}
         if u is None:
             starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
@@ -692,7 +703,7 @@ def fit(
             curvature = _SubsetCurvature(_compiled_curvature(layout, metric.name),
                                          _compiled_full_pass(layout, metric.name), problems, stage.weight,
                                          subset.weight)
-            u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, POLISH_RTOL), max(atol, POLISH_ATOL),
+            u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, polish_rtol), max(atol, POLISH_ATOL),
                                                  final_at, curvature.step)
             if "meat" not in stats:
                 # The last step was checked by the errors' pass alone.  The standard errors take
