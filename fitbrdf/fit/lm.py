@@ -25,6 +25,12 @@ import jax.numpy as jnp
 # Samples per block of the normal equations: a power of two, so that bucketed sample counts
 # (fitbrdf.fit.solve._bucket) of 128K and more divide into blocks of exactly this size.
 BLOCK = 8192
+# Samples per block of the passes without forward-mode tangents (a gradient by reverse mode,
+# every metric's error), whose intermediates are an eighth of a Jacobian's for 8 parameters:
+# on a MERL file, blocks of 32,768 took the gradient 41 -> 33 ms and the errors 69 -> 62 ms,
+# where the Jacobian's passes were no faster than with 8,192 (and twice as slow with 65,536).
+# Bucketed counts of 512K and more divide into blocks of this size.
+PASS_BLOCK = 1 << 15
 LAMBDA_START = 1e-3
 # Past this the step is below rounding of every parameter: the loss cannot be lowered further.
 LAMBDA_MAX = 1e20
@@ -36,17 +42,17 @@ EIGEN_FLOOR = 1e-14
 STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonfinite")
 
 
-def _block_size(n: int) -> int:
+def _block_size(n: int, block: int) -> int:
     size = n & -n  # the largest power of two dividing n
-    return min(size, BLOCK) if size >= 1024 else n
+    return min(size, block) if size >= 1024 else n
 
 
-def sum_over_blocks(per_block, problem):
-    """per_block(block) (a pytree of arrays) summed over blocks of the samples: every leaf of
-    problem has the samples on its first axis.  One block where the count has no power-of-two
-    divisor of 1024 or more."""
+def sum_over_blocks(per_block, problem, block: int = BLOCK):
+    """per_block(block) (a pytree of arrays) summed over blocks of at most `block` samples:
+    every leaf of problem has the samples on its first axis.  One block where the count has
+    no power-of-two divisor of 1024 or more."""
     n = jax.tree.leaves(problem)[0].shape[0]
-    size = _block_size(n)
+    size = _block_size(n, block)
     if size == n:
         return per_block(problem)
     blocks = jax.tree.map(lambda a: a.reshape((n // size, size) + a.shape[1:]), problem)

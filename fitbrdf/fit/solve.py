@@ -389,7 +389,7 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
             sum_sq, gradient = jax.value_and_grad(lambda v: 0.5 * jnp.sum(residuals(v, block) ** 2))(u)
             return 2.0 * sum_sq, gradient
 
-        sum_sq, gradient = lm.sum_over_blocks(block_sums, problem)
+        sum_sq, gradient = lm.sum_over_blocks(block_sums, problem, lm.PASS_BLOCK)
         return {"loss": jnp.sqrt(sum_sq), "gradient": gradient}
 
     return full_pass
@@ -402,7 +402,7 @@ def _errors(model: LobeSum, problem: _Problem):
         f = model.eval(block.geometry)
         return {name: jnp.sum(_scaled_difference(f, block, name) ** 2) for name in METRICS}
 
-    return {name: jnp.sqrt(v) for name, v in lm.sum_over_blocks(block_sums, problem).items()}
+    return {name: jnp.sqrt(v) for name, v in lm.sum_over_blocks(block_sums, problem, lm.PASS_BLOCK).items()}
 
 
 class _SubsetCurvature:
