@@ -94,7 +94,8 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
     Stops when a step's predicted decrease of r.r is at most rtol r.r + atol^2 (atol bounds
     the RMS-like loss sqrt(r.r) below which nothing is left to gain) and, if the step was
     taken, its actual decrease too.  Returns (u, status index into STATUS_NAMES, steps, r.r,
-    J^T J at u).  Traceable; every step evaluates normal_at once, at the trial point.
+    the steps' curvature at u).  Traceable; every step evaluates normal_at once, at the trial
+    point.
     """
     tiny = atol * atol
     sum_sq, gradient, normal = normal_at(u0)
@@ -107,7 +108,7 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
         return ~s["done"] & (s["steps"] < max_steps)
 
     def step(s):
-        curvature = s["normal"] + jnp.diag(jnp.maximum(s["gradient"] * bend(s["u"]), 0.0))
+        curvature = _curvature(s["normal"], s["gradient"], bend(s["u"]))
         scale2 = jnp.maximum(s["scale2"], jnp.diag(curvature))
         scale = jnp.sqrt(jnp.maximum(scale2, EIGEN_FLOOR * jnp.max(scale2)))
         scale = jnp.where(scale > 0, scale, 1.0)
@@ -135,4 +136,9 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
 
     s = jax.lax.while_loop(proceed, step, state)
     status = jnp.where(s["converged"], 0, jnp.where(jnp.isfinite(s["sum_sq"]), 1, 2))
-    return s["u"], status, s["steps"], s["sum_sq"], s["normal"]
+    return s["u"], status, s["steps"], s["sum_sq"], _curvature(s["normal"], s["gradient"], bend(s["u"]))
+
+
+def _curvature(normal, gradient, bend_at_u):
+    """The curvature of the steps: J^T J + diag(max(J^T r * bend(u), 0))."""
+    return normal + jnp.diag(jnp.maximum(gradient * bend_at_u, 0.0))

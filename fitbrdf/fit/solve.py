@@ -75,12 +75,13 @@ CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 ENERGY_MAX_STEPS = 64
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), Newton's iterations with the
-# scout's Hessian a reverse-mode gradient (4 ms): measured from the scout's optimum to the
-# subset's (to rtol 1e-10), paint 3 iterations against 5 LM steps (95 ms), bluebook 4 against
-# 9, acrylic felt 6 against 5.  Where the scout's optimum is too far for that Hessian (amber
-# citrine: the loss rose again after 6 iterations), Levenberg-Marquardt takes over from the
-# lowest loss reached.
-SUBSET_NEWTON_MAX_ITERATIONS = 8
+# scout solve's last curvature (Gauss-Newton's, which costs nothing more) a reverse-mode
+# gradient (4 ms): measured from the scout's optimum to the subset's (to rtol 1e-10), paint
+# took 4 iterations (20 ms) against 5 LM steps (95 ms), bluebook 8 against 9, acrylic felt 6
+# against 5.  Where the scout's optimum is too far for that curvature (amber citrine: still
+# converging after 12), Levenberg-Marquardt takes over from the lowest loss reached.  (The
+# scout's exact Hessian took fewer iterations, 3 on paint, but its program compiled 1.6 s.)
+SUBSET_NEWTON_MAX_ITERATIONS = 12
 
 
 def _bucket(n: int) -> int:
@@ -288,11 +289,11 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         return jnp.concatenate([data_residuals(u, problem), penalty(u)])
 
     def solve_lm(u0, problem):
-        """(u, status, steps, loss)."""
-        u, status, steps, sum_sq, _ = lm.solve(
+        """(u, status, steps, loss, the steps' curvature at u: Gauss-Newton's with the maps' own)."""
+        u, status, steps, sum_sq, curvature = lm.solve(
             lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
             layout.bend, u0, max_steps, rtol, atol)
-        return u, status, steps, jnp.sqrt(sum_sq)
+        return u, status, steps, jnp.sqrt(sum_sq), curvature
 
     def solve_optimistix(u0, problem):
         import optimistix as optx
@@ -314,7 +315,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
             sol = optx.least_squares(scaled, solver, u0 / scale, args=problem, max_steps=max_steps, throw=False)
         u = scale * sol.value
         r = residuals(u, problem)
-        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r))
+        return u, sol.result, sol.stats["num_steps"], jnp.sqrt(jnp.sum(r * r)), jnp.full((u.size,) * 2, jnp.nan)
 
     def loss(u, problem):
         r = residuals(u, problem)
@@ -472,20 +473,20 @@ def _newton_step(curvature: np.ndarray, gradient: np.ndarray) -> np.ndarray:
     return -(vectors @ (inverse * (vectors.T @ gradient)))
 
 
-def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, problems: dict, rtol: float, atol: float):
+def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature, problem, rtol: float,
+                  atol: float):
     """The subset stage from the scout's optimum u: (u, status, steps, loss, solver).  Newton's
-    iterations with the scout's Hessian at u, each taken only if it lowers the subset's loss,
-    until the predicted decrease is at most rtol of r.r (+ atol^2); Levenberg-Marquardt from
-    the lowest loss reached where an iteration does not lower it or SUBSET_NEWTON_MAX_ITERATIONS
-    do not converge (steps then counts both)."""
-    full_pass, problem = _compiled_full_pass(layout, metric_name), problems["subset"]
-    hessian = np.asarray(_compiled_curvature(layout, metric_name)(u, problems["scout"])["hessian"])
+    iterations with the scout solve's last curvature (Gauss-Newton's, with the maps' own), each
+    taken only if it lowers the subset's loss, until the predicted decrease is at most rtol of
+    r.r (+ atol^2); Levenberg-Marquardt from the lowest loss reached where an iteration does
+    not lower it or SUBSET_NEWTON_MAX_ITERATIONS do not converge (steps then counts both)."""
+    full_pass, curvature = _compiled_full_pass(layout, metric_name), np.asarray(curvature)
     at, taken = full_pass(u, problem), 0
-    while taken < SUBSET_NEWTON_MAX_ITERATIONS:
+    while taken < SUBSET_NEWTON_MAX_ITERATIONS and np.all(np.isfinite(curvature)):
         sum_sq, gradient = float(at["loss"]) ** 2, np.asarray(at["gradient"])
         if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient))):
             break
-        delta = _newton_step(hessian, gradient)
+        delta = _newton_step(curvature, gradient)
         if -gradient @ delta <= rtol * sum_sq + atol**2:
             return u, "successful", taken, float(at["loss"]), "newton"
         trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
@@ -493,7 +494,7 @@ def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, problems:
         if not float(trial_at["loss"]) ** 2 < sum_sq:
             break
         u, at, taken = trial, trial_at, taken + 1
-    u_new, result, steps, loss_value = compiled["solve"](u, problem)
+    u_new, result, steps, loss_value, _ = compiled["solve"](u, problem)
     u, status = _finite_or(u_new, u, _status_name(result))
     return u, status, taken + int(steps), float(loss_value), "newton, then lm"
 
@@ -684,14 +685,16 @@ def fit(
             # starts on real paint).
             solved = [compiled["solve"](jnp.asarray(u0, dtype), problem) for u0 in chosen]
             losses = np.array([float(loss) if np.all(np.isfinite(np.asarray(u_k))) else np.inf
-                               for u_k, _, _, loss in solved])
-            steps = [int(k) for _, _, k, _ in solved]
+                               for u_k, _, _, loss, _ in solved])
+            steps = [int(k) for _, _, k, _, _ in solved]
             best = int(np.argmin(losses))
             u, status = _finite_or(solved[best][0], jnp.asarray(chosen[0], dtype), _status_name(solved[best][1]))
+            scout_curvature = solved[best][4]
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
         elif name == "subset" and solver == "lm":
-            u, status, steps, loss_value, used = _subset_solve(layout, metric.name, compiled, u, problems, rtol, atol)
+            u, status, steps, loss_value, used = _subset_solve(layout, metric.name, compiled, u, scout_curvature,
+                                                               problems["subset"], rtol, atol)
             record.update(iterations=steps, loss_value=loss_value, solver=used)
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
@@ -714,7 +717,7 @@ def fit(
             record.update(iterations=steps, loss_value=float(stats["loss"]), solver="newton",
                           curvature_samples=subset.n)
         else:
-            u_new, result, steps, loss_value = compiled["solve"](u, problem)
+            u_new, result, steps, loss_value, _ = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
             record.update(iterations=int(steps), loss_value=float(loss_value))
         # Only after a converged solve: a user's max_steps bounds the work, and a fit that
@@ -749,7 +752,7 @@ def fit(
         # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
         entries = init._scale_entries(fitted, problems["scout"].geometry)
         u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
-        u_new, result, steps, _ = compiled["solve"](u, problems["scout"])
+        u_new, result, steps, _, _ = compiled["solve"](u, problems["scout"])
         u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.compiled_to_model(u)
         rho = np.asarray(_max_albedo(fitted)[0])
