@@ -34,8 +34,8 @@ from .transforms import Layout
 PRESETS = {
     # (size of the subset stage (None: none), number of starts solved in the scout stage, the
     # polish's rtol on r.r after a subset stage: see POLISH_ATOL)
-    "fast": (1 << 14, 2, 1e-7),
-    "default": (1 << 16, 3, 1e-9),
+    "fast": (1 << 14, 2, 1e-6),
+    "default": (1 << 16, 3, 1e-7),
     "exact": (None, 4, None),
 }
 SCOUT_SIZE = 1 << 12
@@ -74,14 +74,17 @@ CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 # constrained optimum is far away and LM walks slowly along the bound; 64 steps cap that.
 ENERGY_MAX_STEPS = 64
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
-# forward-mode Jacobian of the subset (23 ms of 65,536 samples), Newton's iterations with the
-# scout solve's last curvature (Gauss-Newton's, which costs nothing more) a reverse-mode
-# gradient (4 ms): measured from the scout's optimum to the subset's (to rtol 1e-10), paint
-# took 4 iterations (20 ms) against 5 LM steps (95 ms), bluebook 8 against 9, acrylic felt 6
-# against 5.  Where the scout's optimum is too far for that curvature (amber citrine: still
-# converging after 12), Levenberg-Marquardt takes over from the lowest loss reached.  (The
-# scout's exact Hessian took fewer iterations, 3 on paint, but its program compiled 1.6 s.)
-SUBSET_NEWTON_MAX_ITERATIONS = 12
+# forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
+# reverse-mode gradient (4 ms).  The iterations start from the curvature the scout's solve
+# ended with (Gauss-Newton's, with the maps' own: it costs nothing more) and correct it by
+# BFGS's update after each: measured from the scout's optimum to the subset's (to rtol
+# 1e-10), paint took 3 iterations (22 ms) against 5 LM steps (95 ms), bluebook 5 against 9,
+# amber citrine 9 against 10, bindercover 6 against 8.  Without the updates Gauss-Newton's
+# curvature took 4, 8, and 18 on bindercover, and on amber citrine handed over to LM (the
+# residuals' own curvature, which it leaves out, was up to a third of the Hessian); the scout's exact Hessian took fewer, but its program
+# compiled for 1.6 s.  Where the iterations do not lower the loss or do not converge,
+# Levenberg-Marquardt takes over from the lowest loss reached.
+SUBSET_NEWTON_MAX_ITERATIONS = 16
 
 
 def _bucket(n: int) -> int:
@@ -476,10 +479,11 @@ def _newton_step(curvature: np.ndarray, gradient: np.ndarray) -> np.ndarray:
 def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature, problem, rtol: float,
                   atol: float):
     """The subset stage from the scout's optimum u: (u, status, steps, loss, solver).  Newton's
-    iterations with the scout solve's last curvature (Gauss-Newton's, with the maps' own), each
-    taken only if it lowers the subset's loss, until the predicted decrease is at most rtol of
-    r.r (+ atol^2); Levenberg-Marquardt from the lowest loss reached where an iteration does
-    not lower it or SUBSET_NEWTON_MAX_ITERATIONS do not converge (steps then counts both)."""
+    iterations from the scout solve's last curvature (Gauss-Newton's, with the maps' own),
+    updated by BFGS after each, each taken only if it lowers the subset's loss, until the
+    predicted decrease is at most rtol of r.r (+ atol^2); Levenberg-Marquardt from the lowest
+    loss reached where an iteration does not lower it or SUBSET_NEWTON_MAX_ITERATIONS do not
+    converge (steps then counts both)."""
     full_pass, curvature = _compiled_full_pass(layout, metric_name), np.asarray(curvature)
     at, taken = full_pass(u, problem), 0
     while taken < SUBSET_NEWTON_MAX_ITERATIONS and np.all(np.isfinite(curvature)):
@@ -493,10 +497,21 @@ def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature
         trial_at = full_pass(trial, problem)
         if not float(trial_at["loss"]) ** 2 < sum_sq:
             break
+        curvature = _bfgs_update(curvature, delta, np.asarray(trial_at["gradient"]) - gradient)
         u, at, taken = trial, trial_at, taken + 1
     u_new, result, steps, loss_value, _ = compiled["solve"](u, problem)
     u, status = _finite_or(u_new, u, _status_name(result))
     return u, status, taken + int(steps), float(loss_value), "newton, then lm"
+
+
+def _bfgs_update(curvature: np.ndarray, step: np.ndarray, change: np.ndarray) -> np.ndarray:
+    """The curvature corrected by BFGS's update to the gradient's change along a step (kept
+    as it is where the change does not curve upwards)."""
+    along = curvature @ step
+    upwards, inside = change @ step, step @ along
+    if not (upwards > 0.0 and inside > 0.0):
+        return curvature
+    return curvature - np.outer(along, along) / inside + np.outer(change, change) / upwards
 
 
 def _newton_steps(stats_at, u, rtol: float, atol: float, final_at=None, step_at=None):
