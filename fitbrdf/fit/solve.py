@@ -54,12 +54,13 @@ EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # (r.r 2.5e-5 above the optimum, 6.3e-7 after one step, 2.1e-8 after two); this step left
 # 1e-10.  A step predicted to gain at most NEWTON_FINAL_RTOL of r.r is checked by the pass that
 # computes every metric's error, which the fit needs anyway, and is the last if that pass finds
-# the decrease predicted (_newton_steps).  Over 16 real materials at full MERL resolution the
-# default preset then ended within 4e-10 of the exact preset's loss (1-3 steps), where two to
-# five Gauss-Newton steps had ended up to 9e-8 above it.
-# The polish's tolerances bound the user's rtol and atol from below: the default preset's
-# rtol 1e-9 of r.r (5e-10 of the loss); the fast preset's 1e-7 (PRESETS), which on paint
-# takes one step (its loss 5.6e-9 above the exact preset's) where 1e-9 took two.
+# the decrease predicted (_newton_steps).
+# The polish's tolerances bound the user's rtol and atol from below; its rtol is the preset's
+# (PRESETS).  Over 16 real materials at full MERL resolution, on the 13 without energy stage,
+# the default preset's (1e-7 of r.r) ended within 2.9e-8 of the exact preset's loss in one or
+# two steps, the fast preset's (1e-6) within 4.5e-7, where two to five Gauss-Newton steps had
+# ended up to 8.8e-8 and 7.5e-7 above it.  With 1e-9 the default preset ended within 4e-10
+# but took two or three steps on most, and a batch of 100 MERL files 77 s against 66 s.
 POLISH_ATOL, POLISH_MAX_STEPS = 1e-8, 5
 NEWTON_FINAL_RTOL = 1e-3
 # What a polish step leaves to gain was up to six times its estimate (_newton_steps).
