@@ -118,8 +118,8 @@ def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
     # 16,384-sample subset (fitbrdf.fit.solve._SubsetCurvature); the exact preset uses every
     # sample's Jacobian.  Measured here: the fast preset's loss 2.8e-9 above the exact one's
     # after one polish step (its tolerance, rtol 1e-6 of r.r, is 5e-7 of the loss: checked to a
-    # tenth of it), standard
-    # errors within 2.1%; on a full MERL grid of noisy plastic (default preset) within 1.8%.
+    # tenth of it), standard errors within 2.1%; on a full MERL grid of noisy plastic (default
+    # preset) within 1.8%.
     entry = MATERIALS["plastic"]
     samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=2)
     exact = fit(samples, entry["model"], "log", preset="exact", energy=False)
