@@ -403,7 +403,8 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     from fitbrdf.io.samples import freeze
 
     entry = MATERIALS["plastic"]
-    samples = synthesize(material_model(entry), (24, 24, 48), noise=0.02, seed=4)
+    # The grid of the subset-preset test above: the fits reuse its compiled programs.
+    samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=4)
     shared = dataclasses.replace(samples, wi=freeze(samples.wi.copy()), wo=freeze(samples.wo.copy()))
     first = fit(shared, entry["model"], "log", energy=False)
     kept = solve._KeptGeometry._kept
