@@ -1,10 +1,9 @@
 """JAX's persistent compilation cache, for processes that fit once and exit (the CLI).
 
 A fit compiles a handful of XLA programs per model structure, metric and sample-count
-bucket.  Kept on disk, a second process fitting the same model skips compiling them; it still
-traces and lowers them (about 1.7 s of Python for a Lambert+GGX fit of a MERL file).  Every program is kept,
-however fast it compiled: a fit also runs ~80 small operations eagerly, each compiled on
-first use for its shape (~30 ms each).  Measured on this project's 2-core CPU, the whole
+bucket.  Kept on disk, a second process fitting the same model skips compiling them.  Every
+program is kept, however fast it compiled: a fit also runs small operations eagerly, each
+compiled on first use for its shape (~30 ms each).  Measured on this project's 2-core CPU, the whole
 `fitbrdf fit data_synthetic/diffuse.h5 --model lambert` process: 11.0 s with an empty cache,
 6.0 s the next time (8.2 s when only programs over 0.2 s are kept); the cache held 81 files,
 0.5 MB.
@@ -13,10 +12,29 @@ FITBRDF_CACHE_DIR names the folder (default $XDG_CACHE_HOME/fitbrdf/jax, or
 ~/.cache/fitbrdf/jax); set it to the empty string to switch the cache off.  Entries are keyed
 by the program, the JAX version and its flags, so a stale entry is never used.  Nothing is
 evicted (JAX's size limit needs the filelock package): delete the folder to reclaim it.
+
+Beside the compiled programs, the folder keeps the traced ones (`Program`, in programs/):
+JAX's cache is keyed by the lowered program, so a cached process still traced and lowered
+every program before it could find it compiled: 2.9 of the 7 s of a cached `fitbrdf fit` of
+a MERL file (Lambert+GGX), which took 2.8-3.4 s with them kept.  A traced program is kept as
+jax.export serialises it (StableHLO), keyed by everything it was traced from: the versions
+of fitbrdf's sources (a hash of them) and of the libraries it traces through, JAX's
+tracing flags, the backend, what the function closes over (its `key`), its static
+arguments, and its arguments' tree structure, shapes and dtypes.  A process that finds it
+calls the stored program instead (a few milliseconds to load and embed it), and JAX's cache
+finds that compiled.  Its limit: a module constant changed at run time (a test's
+monkeypatch) is not in the key; what a program reads while tracing must be in its source,
+its key or its arguments.
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
+import pickle
+import threading
+
+import numpy as np
 
 MIN_COMPILE_TIME_S = 0.0
 
@@ -28,7 +46,8 @@ def default_cache_dir() -> str:
 
 def enable_compilation_cache(path: str | None = None) -> str | None:
     """Switch JAX's persistent compilation cache on in `path` (FITBRDF_CACHE_DIR, else the
-    default); returns the folder, or None when it is switched off or cannot be created."""
+    default), and the keeping of traced programs (`Program`) in its programs/ folder; returns
+    the folder, or None when it is switched off or cannot be created."""
     if path is None:
         path = os.environ.get("FITBRDF_CACHE_DIR", default_cache_dir())
     if not path:
@@ -42,4 +61,165 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    global _program_dir
+    _program_dir = _writable_folder(os.path.join(path, "programs"))
     return path
+
+
+def _writable_folder(path: str) -> str | None:
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    return path
+
+
+_program_dir: str | None = None  # where traced programs are kept; None: not kept
+# The libraries whose code a fit's programs are traced through.
+_TRACED_THROUGH = ("jax", "jaxlib", "equinox", "lineax", "optimistix", "numpy")
+_TRACING_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
+                  "jax_numpy_rank_promotion")
+
+
+@functools.lru_cache(maxsize=1)
+def _fingerprint() -> bytes:
+    """What every kept program depends on beyond its own key: fitbrdf's sources, the
+    versions of the libraries it is traced through, and the backend."""
+    import importlib.metadata
+
+    import jax
+
+    digest = hashlib.sha256()
+    package = os.path.dirname(os.path.abspath(__file__))
+    for folder, subfolders, files in sorted(os.walk(package)):
+        subfolders.sort()
+        for name in sorted(f for f in files if f.endswith(".py")):
+            path = os.path.join(folder, name)
+            digest.update(os.path.relpath(path, package).encode())
+            with open(path, "rb") as handle:
+                digest.update(handle.read())
+    for library in _TRACED_THROUGH:
+        try:
+            version = importlib.metadata.version(library)
+        except importlib.metadata.PackageNotFoundError:
+            version = "absent"
+        digest.update(f"{library}={version};".encode())
+    digest.update(jax.default_backend().encode())
+    return digest.digest()
+
+
+class _Stored:
+    """One traced program: called on the arguments' leaves, its outputs' tree structure."""
+
+    def __init__(self, call, out_tree):
+        self.call, self.out_tree = call, out_tree
+
+
+class Program:
+    """jax.jit(fun, static_argnums) whose traced programs are kept in the cache folder
+    (module notes) while the compilation cache is on; jax.jit itself otherwise, and inside
+    another trace.  key: what fun closes over that changes what it traces (a layout, a
+    metric's name): its repr is part of every program's key, so it must name values, not
+    objects (no ' at 0x').  Static arguments are keyed by their repr alike."""
+
+    def __init__(self, fun, key, static_argnums=()):
+        import jax
+
+        self._fun, self._static = fun, tuple(sorted(static_argnums))
+        self._jitted = jax.jit(fun, static_argnums=self._static)
+        self._name = f"{fun.__module__}.{getattr(fun, '__qualname__', repr(fun))}"
+        self._key = f"{self._name}|{key!r}"
+        self._stored: dict = {}
+        self._lock = threading.Lock()
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, *args):
+        if _program_dir is None:
+            return self._jitted(*args)
+        import jax
+
+        static = tuple(args[i] for i in self._static)
+        dynamic = [a for i, a in enumerate(args) if i not in self._static]
+        leaves, in_tree = jax.tree.flatten(dynamic)
+        if not all(isinstance(leaf, jax.Array | np.ndarray) for leaf in leaves) or any(
+                isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return self._jitted(*args)
+        avals = tuple((leaf.shape, leaf.dtype, bool(getattr(leaf, "weak_type", False))) for leaf in leaves)
+        flags = tuple(getattr(jax.config, flag) for flag in _TRACING_FLAGS)
+        memory_key = (static, in_tree, avals, flags)
+        stored = self._stored.get(memory_key)
+        if stored is None:
+            with self._lock:
+                stored = self._stored.get(memory_key)
+                if stored is None:
+                    stored = self._stored[memory_key] = self._load_or_trace(static, dynamic, leaves, in_tree, avals,
+                                                                           flags)
+        if stored is False:  # this program cannot be kept
+            return self._jitted(*args)
+        return jax.tree.unflatten(stored.out_tree, stored.call(*leaves))
+
+    def cache_size(self) -> int:
+        """How many programs this holds: kept ones, and those of jax.jit (store off or inside a trace)."""
+        return sum(stored is not False for stored in self._stored.values()) + self._jitted._cache_size()
+
+    def _load_or_trace(self, static, dynamic, leaves, in_tree, avals, flags):
+        import jax
+        from jax import export
+
+        key_text = f"{self._key}|{static!r}|{avals!r}|{flags!r}"
+        if " at 0x" in key_text:
+            return False
+        digest = hashlib.sha256(_fingerprint())
+        digest.update(key_text.encode())
+        try:
+            digest.update(pickle.dumps(in_tree))
+        except (pickle.PicklingError, TypeError, AttributeError):
+            return False
+        path = os.path.join(_program_dir, f"{self._name}-{digest.hexdigest()}.pickle")
+        try:
+            with open(path, "rb") as handle:
+                serialised, skeleton = pickle.load(handle)
+            exported = export.deserialize(serialised)
+            return _Stored(jax.jit(exported.call), jax.tree.structure(skeleton))
+        except FileNotFoundError:
+            pass
+        except Exception:  # noqa: BLE001 - a truncated or foreign file, whatever it raises: traced again and kept anew
+            pass
+        out_tree = []
+
+        def on_leaves(*leaves):
+            merged = iter(jax.tree.unflatten(in_tree, leaves))
+            full = [static[self._static.index(i)] if i in self._static else next(merged)
+                    for i in range(len(static) + len(dynamic))]
+            outputs, tree = jax.tree.flatten(self._fun(*full))
+            out_tree.append(tree)
+            return outputs
+
+        try:
+            exported = export.export(jax.jit(on_leaves))(*leaves)
+            skeleton = jax.tree.unflatten(out_tree[0], [0] * out_tree[0].num_leaves)
+            blob = pickle.dumps((exported.serialize(), skeleton))
+        except (pickle.PicklingError, TypeError, AttributeError, ValueError, ImportError):
+            return False
+        _write_atomically(path, blob)
+        return _Stored(jax.jit(exported.call), out_tree[0])
+
+
+def program(key, static_argnums=()):
+    """Decorator: `Program(fun, key, static_argnums)`."""
+    return lambda fun: Program(fun, key, static_argnums)
+
+
+def _write_atomically(path: str, blob: bytes) -> None:
+    """Written beside and renamed into place: a reader sees the whole file or none (another
+    process may be writing the same program)."""
+    temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    try:
+        with open(temporary, "wb") as handle:
+            handle.write(blob)
+        os.replace(temporary, path)
+    except OSError:  # a full or read-only disk: the program is just not kept
+        try:
+            os.remove(temporary)
+        except OSError:
+            pass

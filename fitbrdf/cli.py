@@ -1240,5 +1240,22 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def run() -> None:
+    """The console command: main(), its exit handlers, and then the process ends at once.
+    Python's own teardown of a fit's process (its modules, JAX's backend and the arrays of a
+    MERL file) took 0.5 s after everything was written; nothing the command made waits for
+    it (outputs are written and closed by then, the pools' threads are idle)."""
+    import atexit
+
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (BrokenPipeError, ValueError):
+        code = code or EXIT_PIPE
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

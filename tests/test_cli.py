@@ -1,6 +1,7 @@
 """The fitbrdf command, run as a user runs it: in a subprocess, on files."""
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -86,6 +87,20 @@ def test_fit_h5_writes_json_and_hdf5_results_and_refuses_overwrites(tmp_path):
     h5 = tmp_path / "r.h5"
     assert main(["fit", source, "--model", "ggx", "--out", str(h5)]) == 0
     assert read_result_hdf5(h5)["params"].keys() == written["params"].keys()
+
+
+def test_a_second_fit_process_traces_none_of_the_fits_programs(tmp_path):
+    """The cache keeps the traced programs (fitbrdf.cache.Program): the next process loads
+    them and traces only the calls that embed them."""
+    for _ in range(2):
+        proc = run("fit", os.path.join(DATA, "glossy_metal.h5"), "--model", "ggx", "--out", str(tmp_path / "r.json"),
+                   "--force", env={"JAX_LOG_COMPILES": "1"})
+        assert proc.returncode == 0, proc.stderr
+    traced = set(re.findall(r"Finished tracing (\S+) for", proc.stderr))
+    assert "call" in traced
+    fit_programs = {"on_leaves", "solve_lm", "loss", "full_pass", "report", "_errors", "_derived",
+                    "max_albedo", "_lobe_terms", "_geometry_and_slope", "to_model", "unconstrained_of_physical"}
+    assert not traced & fit_programs, traced
 
 
 def test_fit_refuses_to_overwrite_its_input(tmp_path):

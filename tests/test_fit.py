@@ -169,9 +169,9 @@ def test_fits_of_similar_sizes_share_one_compiled_solver():
     assert _bucket(smaller.n) == _bucket(samples.n)
     first = fit(samples, "ggx+lambert", rtol=1e-9)
     solve = _compiled(Layout.of(first.model), "log", "lm", 256, 1e-9, 1e-12)["solve"]
-    compiled = solve._cache_size()
+    compiled = solve.cache_size()
     second = fit(smaller, "ggx+lambert", rtol=1e-9)
-    assert second.converged and solve._cache_size() == compiled == 1
+    assert second.converged and solve.cache_size() == compiled == 1
     assert second.time_s < first.time_s
 
 

@@ -28,12 +28,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 
+from ..cache import Program, program
 from ..geometry import local_geometry
 from ..io.samples import Samples
 from ..models import LobeSum
-from .losses import Metric
+from .losses import METRICS, Metric
 from .transforms import Layout
 
 # Width-like parameters by name, each as a function of a GGX-equivalent alpha.  The exponents
@@ -173,12 +173,13 @@ def _set(model: LobeSum, index: int, name: str, value) -> LobeSum:
 @functools.lru_cache(maxsize=64)
 def _batched_eval(layout: Layout):
     """f (B, N, C) of physical vectors (B, P) at a geometry, compiled once per layout."""
-    return jax.jit(jax.vmap(lambda x, geometry: layout.from_physical(x).eval(geometry), in_axes=(0, None)))
+    return Program(jax.vmap(lambda x, geometry: layout.from_physical(x).eval(geometry), in_axes=(0, None)),
+                   ("batched eval", layout))
 
 
 @functools.lru_cache(maxsize=64)
 def _batched_unconstrained(layout: Layout):
-    return jax.jit(jax.vmap(layout.unconstrained_of_physical))
+    return Program(jax.vmap(layout.unconstrained_of_physical), ("batched unconstrained", layout))
 
 
 def _with_value(x: np.ndarray, entry, value) -> np.ndarray:
@@ -232,6 +233,9 @@ def _scale_entries(model: LobeSum, geometry):
 def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, sqrt_weight) -> np.ndarray:
     """The estimates (W, P) with their affine scale entries solved for by bounded linear least
     squares, channel by channel."""
+    # Imported here: scipy.optimize took 0.34 s of every process's start.
+    import scipy.optimize
+
     zeros = estimates.copy()
     for entry in entries:
         zeros[:, entry.start:entry.start + entry.size] = 0.0
@@ -254,10 +258,11 @@ def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, s
     return solved
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def _geometry_and_slope(wi, wo, y, metric: Metric):
+@program("geometry and slope", static_argnums=(3,))
+def _geometry_and_slope(wi, wo, y, metric_name: str):
     """The samples' geometry and the metric's slope d'(y) at the data (one compiled program,
     where eagerly each operation compiled on first use)."""
+    metric = METRICS[metric_name]
     geometry = local_geometry(wi, wo)
     prepared = metric.prepare(y, geometry.cos_i)
     _, slope = jax.jvp(lambda f: metric.difference(f, prepared, geometry.cos_i), (y,), (jnp.ones_like(y),))
@@ -269,7 +274,7 @@ def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features:
     """N_CANDIDATES unconstrained starts (rows): (the start,) the data's estimate at several
     widths and a roughness grid, each with its scale parameters solved for."""
     geometry, slope = _geometry_and_slope(jnp.asarray(scout.wi), jnp.asarray(scout.wo), jnp.asarray(scout.value),
-                                          metric)
+                                          metric.name)
     # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2.
     sqrt_weight = np.sqrt(scout.weight)[:, None] * np.abs(np.asarray(slope))
     y = scout.value

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cache import Program, program
 from ..errors import DataError, FitbrdfError, UnknownNameError
 from ..geometry import LocalGeometry, local_geometry
 from ..io.samples import Samples, is_frozen
@@ -48,7 +49,7 @@ _STATUS_NAMES = ("successful", "nonlinear_max_steps_reached", "nonlinear_diverge
 EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # After a subset stage has converged, the polish on every sample starts within sampling error
 # of its optimum.  Its steps (_SubsetCurvature.step) take the full set's gradient, and from
-# the subset its Hessian of r.r / 2 and the rest of its loss along the step.  Gauss-Newton's
+# the subset the rest of its loss along the step (its curvature included).  Gauss-Newton's
 # J^T J leaves out the residuals' own curvature, which measured data, that no model fits
 # exactly, do not: on paint each Gauss-Newton step shrank what was left to gain thirtyfold
 # (r.r 2.5e-5 above the optimum, 6.3e-7 after one step, 2.1e-8 after two); this step left
@@ -57,8 +58,8 @@ EARLY_RTOL, EARLY_ATOL, EARLY_MAX_STEPS = 1e-6, 1e-8, 100
 # the decrease predicted (_newton_steps).
 # The polish's tolerances bound the user's rtol and atol from below; its rtol is the preset's
 # (PRESETS).  Over 16 real materials at full MERL resolution, on the 13 without energy stage,
-# the default preset's (1e-7 of r.r) ended within 2.9e-8 of the exact preset's loss in one or
-# two steps, the fast preset's (1e-6) within 4.5e-7, where two to five Gauss-Newton steps had
+# the default preset's (1e-7 of r.r) ended within 3.0e-8 of the exact preset's loss in one or
+# two steps, the fast preset's (1e-6) within 4.4e-7, where two to five Gauss-Newton steps had
 # ended up to 8.8e-8 and 7.5e-7 above it.  With 1e-9 the default preset ended within 4e-10
 # but took two or three steps on most, and a batch of 100 MERL files 77 s against 66 s.
 POLISH_ATOL, POLISH_MAX_STEPS = 1e-8, 5
@@ -237,14 +238,21 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
     return _Problem(geometry, value, prepared, scale)
 
 
+def _on_device(device, build, *args):
+    """build(*args) with the caller's default device: the device is a thread's own setting
+    (jax.default_device), and a batch worker's fits are on its device, not on the first."""
+    with jax.default_device(device):
+        return build(*args)
+
+
 def _prepared_and_scale(value, weight, cos_i, metric_name: str):
     return {metric_name: METRICS[metric_name].prepare(value, cos_i)}, residual_scale(weight, value.shape[1])
 
 
-_data_terms = jax.jit(_prepared_and_scale, static_argnums=3)
+_data_terms = Program(_prepared_and_scale, "data terms", static_argnums=(3,))
 
 
-@functools.partial(jax.jit, static_argnums=4)
+@program("derived", static_argnums=(4,))
 def _derived(wi, wo, value, weight, metric_name: str):
     """The geometry (but wi and wo), the prepared data and the residual scale, in one compiled
     pass over the samples (eager, the geometry of a MERL file took a second).  Only the
@@ -281,6 +289,8 @@ def _make_solver(name: str, rtol: float, atol: float):
 @functools.lru_cache(maxsize=64)
 def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int, rtol: float, atol: float,
               energy: bool = False):
+    settings = (layout, metric_name, solver_name, max_steps, rtol, atol, energy)
+
     def data_residuals(u, problem):
         return _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name).ravel()
 
@@ -326,8 +336,8 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         return jnp.sum(r * r)
 
     return {
-        "solve": jax.jit(solve_lm if solver_name == "lm" else solve_optimistix),
-        "losses": jax.jit(jax.vmap(loss, in_axes=(0, None))),
+        "solve": Program(solve_lm if solver_name == "lm" else solve_optimistix, ("solve", *settings)),
+        "losses": Program(jax.vmap(loss, in_axes=(0, None)), ("losses", *settings)),
         "residuals": data_residuals,
     }
 
@@ -342,7 +352,7 @@ def _map_derivatives(layout: Layout, u):
 def _compiled_report(layout: Layout, metric_name: str):
     residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
 
-    @jax.jit
+    @program(("report", layout, metric_name))
     def report(u, problem):
         """The minimised metric's error, and the Jacobian's J^T J, J^T r and J^T diag(r^2) J at u."""
         def block_sums(block):
@@ -357,30 +367,6 @@ def _compiled_report(layout: Layout, metric_name: str):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_curvature(layout: Layout, metric_name: str):
-    residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
-
-    @jax.jit
-    def curvature(u, problem):
-        """At u: the Hessian of r.r / 2, J^T J and J^T diag(r^2) J, from one forward-mode pass
-        over the reverse-mode gradient J^T r (its tangents are the Hessian's columns, the
-        residuals' are J's), and the maps' derivatives."""
-        def block_sums(block):
-            def gradient_and_residuals(v):
-                r, pullback = jax.vjp(lambda w: residuals(w, block), v)
-                return (pullback(r)[0], r), r
-
-            (hessian, jac), r = jax.jacfwd(gradient_and_residuals, has_aux=True)(u)
-            return {"hessian": hessian, "normal": jac.T @ jac, "meat": (jac * (r * r)[:, None]).T @ jac}
-
-        sums = lm.sum_over_blocks(block_sums, problem)
-        sums["hessian"] = 0.5 * (sums["hessian"] + sums["hessian"].T)
-        return {**sums, "derivative": _map_derivatives(layout, u)}
-
-    return curvature
-
-
-@functools.lru_cache(maxsize=64)
 def _compiled_full_pass(layout: Layout, metric_name: str):
     """One pass over every sample: the minimised metric's error and its gradient J^T r, by
     reverse mode over blocks of samples (about three model evaluations, where the Jacobian of
@@ -388,7 +374,7 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
     parameters (`_errors`)."""
     residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
 
-    @jax.jit
+    @program(("full pass", layout, metric_name))
     def full_pass(u, problem):
         def block_sums(block):
             sum_sq, gradient = jax.value_and_grad(lambda v: 0.5 * jnp.sum(residuals(v, block) ** 2))(u)
@@ -400,7 +386,7 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
     return full_pass
 
 
-@jax.jit
+@program("errors")
 def _errors(model: LobeSum, problem: _Problem):
     """Every metric's error, in one pass over the samples (in blocks)."""
     def block_sums(block):
@@ -419,25 +405,29 @@ class _SubsetCurvature:
     errors and the gradient are always the full set's.  J^T diag(r^2) J carries the measure
     squared: a subset weight stands for a whole block, so the subset's is rescaled by
     sum(w^2) over all samples / sum(W^2) over the subset's.
+
+    The steps' iteration matrix (`step`) is the curvature the subset stage ended with (BFGS's,
+    or Levenberg-Marquardt's J^T J with the maps' own): the fixed point of the iterations does
+    not depend on it, only how fast they reach it.  The subset's exact Hessian, a
+    forward-over-reverse program of its own, compiled for 1.4-1.9 s of every cold start.
     """
 
-    def __init__(self, curvature, full_pass, problems: dict, full_weight, subset_weight):
-        self.curvature, self.full_pass, self.problems = curvature, full_pass, problems
+    def __init__(self, report, full_pass, problems: dict, full_weight, subset_weight, iteration_matrix):
+        self.report, self.full_pass, self.problems = report, full_pass, problems
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
-        self.latest = None  # the subset's statistics where `stats` last computed them
+        self.iteration_matrix = iteration_matrix
 
     def stats(self, u):
-        """The full set's loss and gradient, and the subset's Hessian, J^T J, J^T diag(r^2) J
-        and the maps' derivatives at u."""
+        """The full set's loss and gradient at u, and the steps' iteration matrix."""
         full = self.full_pass(u, self.problems["polish"])
-        self.latest = self.uncertainty(u)
-        return {"loss": full["loss"], "gradient": full["gradient"], **self.latest}
+        return {"loss": full["loss"], "gradient": full["gradient"], "hessian": self.iteration_matrix}
 
     def uncertainty(self, u):
-        """The subset's curvature at u: the Hessian, and what the standard errors need (J^T J,
-        J^T diag(r^2) J and the maps' derivatives)."""
-        curvature = self.curvature(u, self.problems["subset"])
-        return {**curvature, "meat": self.meat_factor * curvature["meat"]}
+        """What the standard errors need at u, from the subset: J^T J, J^T diag(r^2) J and the
+        maps' derivatives."""
+        report = self.report(u, self.problems["subset"])
+        return {"normal": report["normal"], "meat": self.meat_factor * report["meat"],
+                "derivative": report["derivative"]}
 
     def step(self, u, stats):
         """(delta, the predicted decrease of r.r): the full set's step from u, with the subset
@@ -448,11 +438,11 @@ class _SubsetCurvature:
         to gain, where the Hessian's sampling error alone would leave 1e-10.  This step
         minimises instead the subset's loss corrected to the full set's gradient at u,
             r.r_subset(u + delta) / 2 + (g_full(u) - g_subset(u)) . delta,
-        by fixed-point iterations with the subset's Hessian at u, a gradient pass over the
+        by fixed-point iterations (the class notes' iteration matrix), a gradient pass over the
         subset each: the subset's loss carries the curvature along the step and the terms
         beyond it, to its sampling error.  The decrease it predicts is the corrected loss's."""
         problem = self.problems["subset"]
-        gradient, hessian = np.asarray(stats["gradient"]), np.asarray(stats["hessian"])
+        gradient, hessian = np.asarray(stats["gradient"]), self.iteration_matrix
         at_u = self.full_pass(u, problem)
         offset = gradient - np.asarray(at_u["gradient"])
         base = float(at_u["loss"]) ** 2
@@ -479,7 +469,8 @@ def _newton_step(curvature: np.ndarray, gradient: np.ndarray) -> np.ndarray:
 
 def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature, problem, rtol: float,
                   atol: float):
-    """The subset stage from the scout's optimum u: (u, status, steps, loss, solver).  Newton's
+    """The subset stage from the scout's optimum u: (u, status, steps, loss, solver, the
+    curvature it ended with: BFGS's, or Levenberg-Marquardt's).  Newton's
     iterations from the scout solve's last curvature (Gauss-Newton's, with the maps' own),
     updated by BFGS after each, each taken only if it lowers the subset's loss, until the
     predicted decrease is at most rtol of r.r (+ atol^2); Levenberg-Marquardt from the lowest
@@ -493,16 +484,16 @@ def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature
             break
         delta = _newton_step(curvature, gradient)
         if -gradient @ delta <= rtol * sum_sq + atol**2:
-            return u, "successful", taken, float(at["loss"]), "newton"
+            return u, "successful", taken, float(at["loss"]), "newton", curvature
         trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
         trial_at = full_pass(trial, problem)
         if not float(trial_at["loss"]) ** 2 < sum_sq:
             break
         curvature = _bfgs_update(curvature, delta, np.asarray(trial_at["gradient"]) - gradient)
         u, at, taken = trial, trial_at, taken + 1
-    u_new, result, steps, loss_value, _ = compiled["solve"](u, problem)
+    u_new, result, steps, loss_value, curvature = compiled["solve"](u, problem)
     u, status = _finite_or(u_new, u, _status_name(result))
-    return u, status, taken + int(steps), float(loss_value), "newton, then lm"
+    return u, status, taken + int(steps), float(loss_value), "newton, then lm", np.asarray(curvature)
 
 
 def _bfgs_update(curvature: np.ndarray, step: np.ndarray, change: np.ndarray) -> np.ndarray:
@@ -680,11 +671,13 @@ def fit(
     stages, u, stats = [], None, None
     report = _compiled_report(layout, metric.name)
     curvature = None  # a _SubsetCurvature once the polish takes the subset's
+    subset_curvature = None  # the curvature the subset stage ended with, for the polish
     problems = {}
     # The last stage's problem (every sample) depends on the data alone: built beside the
     # earlier stages, its gathers and compiled pass overlap their Python and small solves.
     last_name, last_stage = stage_data[-1]
-    last_problem = _BUILDS.submit(_problem, last_stage, dtype, metric.name) if len(stage_data) > 1 else None
+    last_problem = (_BUILDS.submit(_on_device, jax.config.jax_default_device, _problem, last_stage, dtype, metric.name)
+                    if len(stage_data) > 1 else None)
     for index, (name, stage) in enumerate(stage_data):
         compiled = _compiled(layout, metric.name, solver,
                              *_stage_tolerances(name, index == len(stage_data) - 1, max_steps, rtol, atol))
@@ -709,8 +702,8 @@ def fit(
             record.update(starts=n_starts, start_losses=[float(v) for v in losses], best_start=best,
                           iterations=int(steps[best]), loss_value=float(losses[best]))
         elif name == "subset" and solver == "lm":
-            u, status, steps, loss_value, used = _subset_solve(layout, metric.name, compiled, u, scout_curvature,
-                                                               problems["subset"], rtol, atol)
+            u, status, steps, loss_value, used, subset_curvature = _subset_solve(
+                layout, metric.name, compiled, u, scout_curvature, problems["subset"], rtol, atol)
             record.update(iterations=steps, loss_value=loss_value, solver=used)
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
@@ -719,16 +712,12 @@ def fit(
                 errors = _errors(layout.compiled_to_model(u_at), problem)
                 return {"loss": errors[metric.name], "errors": errors, "at": u_at}
 
-            curvature = _SubsetCurvature(_compiled_curvature(layout, metric.name),
-                                         _compiled_full_pass(layout, metric.name), problems, stage.weight,
-                                         subset.weight)
+            if subset_curvature is None or not np.all(np.isfinite(subset_curvature)):
+                subset_curvature = np.asarray(report(u, problems["subset"])["normal"])  # another solver's stage
+            curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problems, stage.weight,
+                                         subset.weight, subset_curvature)
             u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, polish_rtol), max(atol, POLISH_ATOL),
                                                  final_at, curvature.step)
-            if "meat" not in stats:
-                # The last step was checked by the errors' pass alone.  The standard errors take
-                # the subset's curvature from where that step started: it moved the parameters
-                # within the subset's sampling error, to which the subset estimates them anyway.
-                stats = {**curvature.latest, **stats}
             status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
             record.update(iterations=steps, loss_value=float(stats["loss"]), solver="newton",
                           curvature_samples=subset.n)
@@ -831,10 +820,10 @@ def fit(
     )
 
 
-_max_albedo = jax.jit(constraints.max_albedo)
+_max_albedo = Program(constraints.max_albedo, "max albedo")
 
 
-@functools.partial(jax.jit, static_argnums=2)
+@program("lobe terms", static_argnums=(2,))
 def _lobe_terms(model: LobeSum, problem: _Problem, metric_name: str):
     """Per lobe, its reflected radiance under the sample measure (the squared residual scale
     is proportional to it, zero on padding) and the metric's error of the model without it;

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cache import Program
 from ..models import LobeSum
 from ..models.base import is_scale_parameter
 
@@ -138,7 +139,7 @@ class Layout:
 # By value: every fit builds its own Layout, and equal layouts share the compiled function.
 @functools.lru_cache(maxsize=128)
 def _compiled_method(layout: Layout, name: str):
-    return jax.jit(getattr(layout, name))
+    return Program(getattr(layout, name), (name, layout))
 
 
 def _forward(u, lo, hi):
