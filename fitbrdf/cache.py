@@ -17,14 +17,14 @@ Beside the compiled programs, the folder keeps the traced ones (`Program`, in pr
 JAX's cache is keyed by the lowered program, so a cached process still traced and lowered
 every program before it could find it compiled: 2.9 of the 7 s of a cached `fitbrdf fit` of
 a MERL file (Lambert+GGX), which took 2.8-3.4 s with them kept.  A traced program is kept as
-jax.export serialises it (StableHLO), keyed by everything it was traced from: the versions
-of fitbrdf's sources (a hash of them) and of the libraries it traces through, JAX's
-tracing flags, the backend, what the function closes over (its `key`), its static
-arguments, and its arguments' tree structure, shapes and dtypes.  A process that finds it
-calls the stored program instead (a few milliseconds to load and embed it), and JAX's cache
-finds that compiled.  Its limit: a module constant changed at run time (a test's
-monkeypatch) is not in the key; what a program reads while tracing must be in its source,
-its key or its arguments.
+jax.export serialises it (StableHLO), keyed by everything it was traced from: a hash of
+fitbrdf's sources and of the files of lobes and metrics registered from outside it, the
+versions of the libraries it traces through, JAX's tracing flags, the backend, what the
+function closes over (its `key`), its static arguments, and its arguments' tree structure,
+shapes and dtypes.  A process that finds it calls the stored program instead (a few
+milliseconds to load and embed it), and JAX's cache finds that compiled.  Its limit: a module
+constant changed at run time (a test's monkeypatch) is not in the key; what a program reads
+while tracing must be in its source, its key or its arguments.
 """
 from __future__ import annotations
 
@@ -108,6 +108,27 @@ def _fingerprint() -> bytes:
     return digest.digest()
 
 
+def _extension_sources() -> tuple[str, ...] | None:
+    """The source files of the lobes and metrics registered from outside fitbrdf, whose code
+    the programs trace too; None where one has no source file (defined in a notebook): then
+    nothing names its version, and its programs are not kept."""
+    import sys
+
+    from .fit.losses import METRICS
+    from .models import LOBES
+
+    package = os.path.dirname(os.path.abspath(__file__)) + os.sep
+    traced = list(LOBES.values()) + [f for metric in METRICS.values() for f in (metric.prepare, metric.difference)]
+    files = set()
+    for obj in traced:
+        path = getattr(sys.modules.get(getattr(obj, "__module__", None)), "__file__", None)
+        if path is None:
+            return None
+        if not os.path.abspath(path).startswith(package):
+            files.add(os.path.abspath(path))
+    return tuple(sorted(files))
+
+
 class _Stored:
     """One traced program: called on the arguments' leaves, its outputs' tree structure."""
 
@@ -167,10 +188,14 @@ class Program:
         from jax import export
 
         key_text = f"{self._key}|{static!r}|{avals!r}|{flags!r}"
-        if " at 0x" in key_text:
+        extensions = _extension_sources()
+        if " at 0x" in key_text or extensions is None:
             return False
         digest = hashlib.sha256(_fingerprint())
         digest.update(key_text.encode())
+        for path in extensions:
+            with open(path, "rb") as handle:
+                digest.update(path.encode() + handle.read())
         try:
             digest.update(pickle.dumps(in_tree))
         except (pickle.PicklingError, TypeError, AttributeError):

@@ -78,3 +78,31 @@ def test_modules_go_in_and_come_out_as_they_are(program_dir):
         for a, b in zip(jax.tree.leaves(rebuilt), jax.tree.leaves(model)):
             np.testing.assert_allclose(a, b, rtol=1e-12)
     assert len(list(program_dir.iterdir())) == 1
+
+
+def test_a_lobe_registered_from_outside_fitbrdf_keys_the_programs_by_its_source(program_dir, tmp_path,
+                                                                                monkeypatch):
+    import importlib
+
+    from fitbrdf.models import LOBES
+
+    source = tmp_path / "outside_lobes.py"
+    source.write_text("from fitbrdf.models.lambert import Lambert\n\n\nclass OutsideLambert(Lambert):\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    outside = importlib.import_module("outside_lobes")
+    monkeypatch.setitem(LOBES, "outside_lambert", outside.OutsideLambert)
+    traces = []
+
+    def call():
+        return cache.Program(counted(traces), "test", static_argnums=(1,))(jnp.ones(2), "double")
+
+    call()
+    call()
+    assert len(traces) == 1
+    source.write_text(source.read_text() + "# edited: its programs may trace differently\n")
+    call()
+    assert len(traces) == 2 and len(list(program_dir.iterdir())) == 2
+    # A lobe without a source file (defined in a notebook) names no version: nothing is kept.
+    monkeypatch.setattr(outside.OutsideLambert, "__module__", "defined_in_a_notebook")
+    call()
+    assert len(traces) == 3 and len(list(program_dir.iterdir())) == 2
