@@ -378,6 +378,18 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
     return full_pass
 
 
+@functools.lru_cache(maxsize=64)
+def _compiled_albedo(layout: Layout):
+    @program(("albedo values", layout))
+    def albedo_and_jacobian(u):
+        """The albedo at every grid angle and channel (constraints.albedo_on_grid), and its
+        Jacobian in u, in one forward-mode pass."""
+        jac, rho = lm.jacobian(lambda v: constraints.albedo_on_grid(layout.to_model(v))[0].ravel(), u)
+        return rho, jac
+
+    return albedo_and_jacobian
+
+
 def _energy_solve(layout: Layout, metric_name: str, u0, problem, report):
     """The energy stage from u0 (on the bound): r.r on `problem` minimised under the
     constraints rho(theta_k) <= 1 by scipy's SLSQP.  Returns (u, status, iterations,
@@ -393,15 +405,13 @@ def _energy_solve(layout: Layout, metric_name: str, u0, problem, report):
     variables are u scaled by sqrt(diag(J^T J)) at u0, and the loss by its value there."""
     import scipy.optimize
 
-    full_pass = _compiled_full_pass(layout, metric_name)
+    full_pass, albedo_at = _compiled_full_pass(layout, metric_name), _compiled_albedo(layout)
     dtype = u0.dtype
     at_start = report(u0, problem)
-    base = max(float(at_start["loss"]) ** 2, np.finfo(float).tiny)
-    # The Hessian of r.r / base is about 2 (J^T J + the maps' term) / base: in these units its
-    # diagonal is 1, as the identity SLSQP starts from.
-    diagonal = 2.0 * np.diag(np.asarray(lm._curvature(at_start["normal"], at_start["gradient"], layout.bend(u0)))) / base
+    diagonal = np.diag(np.asarray(lm._curvature(at_start["normal"], at_start["gradient"], layout.bend(u0))))
     scale = np.sqrt(np.maximum(diagonal, 1e-12 * max(diagonal.max(), 0.0)))
     scale = np.where(scale > 0, scale, 1.0)
+    base = max(float(full_pass(u0, problem)["loss"]) ** 2, np.finfo(float).tiny)
 
     def objective(v):
         at = full_pass(jnp.asarray(v / scale, dtype), problem)
@@ -412,13 +422,14 @@ def _energy_solve(layout: Layout, metric_name: str, u0, problem, report):
         return value, gradient
 
     def albedo_values(v):
+        """rho at v, without the Jacobian: SLSQP asks for the values at every point its line
+        searches try, the Jacobian only where an iteration lands."""
         return np.asarray(_albedo_on_grid(layout.compiled_to_model(jnp.asarray(v / scale, dtype)))[0], float).ravel()
 
-    # The constraints' Jacobian by SLSQP's own forward differences of the program that every
-    # fit runs for its largest albedo: forward mode through the quadrature compiled for 2.8-3 s
-    # and took 10 ms a call for Lambert+GGX (differences: 9 calls of 1.6 ms) and 168 ms for
-    # anisotropic GGX (10 of 6.4 ms); reverse mode was slower still.
-    constraint = {"type": "ineq", "fun": lambda v: 1.0 - albedo_values(v)}
+    def albedo_jacobian(v):
+        return np.asarray(albedo_at(jnp.asarray(v / scale, dtype))[1], float) / scale
+
+    constraint = {"type": "ineq", "fun": lambda v: 1.0 - albedo_values(v), "jac": lambda v: -albedo_jacobian(v)}
     solved = scipy.optimize.minimize(objective, np.asarray(u0, float) * scale, jac=True, method="SLSQP",
                                      constraints=[constraint],
                                      options={"ftol": ENERGY_FTOL, "maxiter": ENERGY_MAX_ITERATIONS})
