@@ -407,8 +407,7 @@ def _energy_solve(layout: Layout, metric_name: str, u0, problem, report):
 
     full_pass, albedo_at = _compiled_full_pass(layout, metric_name), _compiled_albedo(layout)
     dtype = u0.dtype
-    at_start = report(u0, problem)
-    diagonal = np.diag(np.asarray(lm._curvature(at_start["normal"], at_start["gradient"], layout.bend(u0))))
+    diagonal = np.diag(np.asarray(report(u0, problem)["normal"]))
     scale = np.sqrt(np.maximum(diagonal, 1e-12 * max(diagonal.max(), 0.0)))
     scale = np.where(scale > 0, scale, 1.0)
     base = max(float(full_pass(u0, problem)["loss"]) ** 2, np.finfo(float).tiny)
