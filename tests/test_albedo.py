@@ -224,7 +224,7 @@ def test_max_directional_albedo_is_the_grid_maximum_and_traceable():
 
 
 def test_albedo_at_order_has_finite_gradients_proportional_in_the_scale():
-    """The fit's energy stage differentiates it; albedo is linear in ks."""
+    """The fit's energy penalty differentiates it; albedo is linear in ks."""
     model = lobe("ggx", {"ks": 0.7, "alpha": 1e-3, "f0": 0.5})
     theta, phi = jnp.asarray(ANGLES), jnp.full(ANGLES.shape, PHI)
     value = albedo_at_order(model.lobes[0], theta, phi, 0)

@@ -99,7 +99,7 @@ def test_a_second_fit_process_traces_none_of_the_fits_programs(tmp_path):
     traced = set(re.findall(r"Finished tracing (\S+) for", proc.stderr))
     assert "call" in traced
     fit_programs = {"on_leaves", "solve_lm", "loss", "full_pass", "report", "_errors", "_derived",
-                    "albedo_on_grid", "albedo_and_jacobian", "_lobe_terms", "_geometry_and_slope", "to_model", "unconstrained_of_physical"}
+                    "max_albedo", "_lobe_terms", "_geometry_and_slope", "to_model", "unconstrained_of_physical"}
     assert not traced & fit_programs, traced
 
 

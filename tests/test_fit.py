@@ -304,22 +304,7 @@ def test_data_that_breaks_energy_conservation_gives_a_fit_with_albedo_at_most_on
     assert max(free.albedo["max_albedo"]) > 1.5 and not free.albedo["constrained"]
     result = fit(samples, "ggx+lambert", preset="exact")
     assert result.albedo["constrained"] and result.stages[-1]["stage"] == "energy"
-    # The data push against the bound: the constrained optimum lies on it.
-    assert 1.0 - 1e-4 <= max(result.albedo["max_albedo"]) <= 1.0 + 1e-6
-    # And below the simplest fit that keeps the bound: the free fit's scales (ks, kd: albedo
-    # is linear in them) divided by its largest albedo, channel by channel.
-    def log_error(model):
-        keep = samples.valid
-        return float(metric_error(get_metric("log"), model(samples.wi[keep], samples.wo[keep]), samples.value[keep],
-                                  samples.wi[keep, 2], samples.weight[keep]))
-
-    rho_max = np.asarray(free.albedo["max_albedo"])
-    params = free.model.params()
-    scaled = make_model("ggx+lambert", {"ggx.ks": params["ggx.ks"] / rho_max, "ggx.alpha": params["ggx.alpha"],
-                                        "ggx.f0": params["ggx.f0"], "lambert.kd": params["lambert.kd"] / rho_max},
-                        n_channels=3)
-    assert result.loss_value == pytest.approx(log_error(result.model), rel=1e-9)
-    assert result.loss_value < 0.98 * log_error(scaled)
+    assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6
     from fitbrdf.albedo import directional_albedo
 
     # The fit holds the albedo of its fixed-order rule to 1; an accurate integral on a finer

@@ -255,8 +255,8 @@ def test_a_failed_float32_solve_reports_its_status_and_a_finite_iterate(scale):
     samples = grid_samples(log_uniform(N_GRID, seed=3) * scale)
     with jax.enable_x64(False):
         try:
-            # Without the energy stage, whose float32 programs would compile for many seconds;
-            # the energy stage's own stability is in test_fits_of_extreme_data_are_finite.
+            # Without the energy stage, whose float32 penalty solve would compile for half a
+            # minute; the energy stage's own stability is in test_fits_of_extreme_data_are_finite.
             result = fit(samples, "ggx+lambert", "l2cos", preset="exact", max_steps=1, energy=False)
         except FitbrdfError as error:
             assert scale > 1 and str(error).startswith("hard-case data: ")

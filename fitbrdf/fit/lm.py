@@ -71,12 +71,16 @@ def jacobian(residuals, u):
     return jax.jacfwd(lambda v: (residuals(v),) * 2, has_aux=True)(u)
 
 
-def normal_equations(residuals, u, problem):
-    """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples."""
+def normal_equations(residuals, u, problem, extra=None):
+    """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples;
+    extra(u), if given, adds a few residuals that depend on u alone (the energy penalty)."""
     def sums_of(jac, r):
         return r @ r, jac.T @ r, jac.T @ jac
 
-    return sum_over_blocks(lambda block: sums_of(*jacobian(lambda v: residuals(v, block), u)), problem)
+    sums = sum_over_blocks(lambda block: sums_of(*jacobian(lambda v: residuals(v, block), u)), problem)
+    if extra is not None:
+        sums = jax.tree.map(jnp.add, sums, sums_of(*jacobian(extra, u)))
+    return sums
 
 
 def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):

@@ -69,13 +69,12 @@ GAP_ESTIMATE_MARGIN = 10.0
 # The fixed-point iterations of a polish step stop once the next would change its predicted
 # decrease by less than CORRECTED_RTOL of it.
 CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
-# The energy stage (_energy_solve): SLSQP stops when an iteration changes r.r by less than
-# ENERGY_FTOL of it at the stage's start.  On eight MERL files (real and synthetic) 1e-9 gave
-# the losses of 1e-12 to nine digits, in 12-31 iterations.
-ENERGY_FTOL, ENERGY_MAX_ITERATIONS = 1e-9, 100
-# What the energy stage's objective (r.r over its value at the start) reports where the
-# model overflowed.
-OVERFLOWED_LOSS = 1e30
+# The energy stage re-solves on the scout's samples with penalty residuals, from the fit
+# scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
+# the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
+# data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
+# constrained optimum is far away and LM walks slowly along the bound; 64 steps cap that.
+ENERGY_MAX_STEPS = 64
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
 # reverse-mode gradient (4 ms).  The iterations start from the curvature the scout's solve
@@ -288,16 +287,25 @@ def _make_solver(name: str, rtol: float, atol: float):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int, rtol: float, atol: float):
-    settings = (layout, metric_name, solver_name, max_steps, rtol, atol)
+def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int, rtol: float, atol: float,
+              energy: bool = False):
+    settings = (layout, metric_name, solver_name, max_steps, rtol, atol, energy)
+
+    def data_residuals(u, problem):
+        return _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name).ravel()
+
+    def penalty(u):
+        return constraints.penalty(layout.to_model(u))
 
     def residuals(u, problem):
-        return _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name).ravel()
+        if not energy:
+            return data_residuals(u, problem)
+        return jnp.concatenate([data_residuals(u, problem), penalty(u)])
 
     def solve_lm(u0, problem):
         """(u, status, steps, loss, the steps' curvature at u: Gauss-Newton's with the maps' own)."""
         u, status, steps, sum_sq, curvature = lm.solve(
-            lambda v: lm.normal_equations(residuals, v, problem),
+            lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
             layout.bend, u0, max_steps, rtol, atol)
         return u, status, steps, jnp.sqrt(sum_sq), curvature
 
@@ -330,7 +338,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
     return {
         "solve": Program(solve_lm if solver_name == "lm" else solve_optimistix, ("solve", *settings)),
         "losses": Program(jax.vmap(loss, in_axes=(0, None)), ("losses", *settings)),
-        "residuals": residuals,
+        "residuals": data_residuals,
     }
 
 
@@ -376,67 +384,6 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
         return {"loss": jnp.sqrt(sum_sq), "gradient": gradient}
 
     return full_pass
-
-
-@functools.lru_cache(maxsize=64)
-def _compiled_albedo(layout: Layout):
-    @program(("albedo values", layout))
-    def albedo_and_jacobian(u):
-        """The albedo at every grid angle and channel (constraints.albedo_on_grid), and its
-        Jacobian in u, in one forward-mode pass."""
-        jac, rho = lm.jacobian(lambda v: constraints.albedo_on_grid(layout.to_model(v))[0].ravel(), u)
-        return rho, jac
-
-    return albedo_and_jacobian
-
-
-def _energy_solve(layout: Layout, metric_name: str, u0, problem, report):
-    """The energy stage from u0 (on the bound): r.r on `problem` minimised under the
-    constraints rho(theta_k) <= 1 by scipy's SLSQP.  Returns (u, status, iterations,
-    SLSQP's message).
-
-    SLSQP (sequential quadratic programming, with a BFGS model of the Lagrangian) linearises
-    the constraints at every iteration, where penalty residuals that LM solved (the previous
-    energy stage) made the bound a cliff it walked along: on synthetic Lambert+GGX files
-    whose GGX alone broke the bound, 64 LM steps (0.8-1.2 s, unconverged) ended 1.1% above
-    the losses that SLSQP reached in 19-23 iterations (0.5-0.6 s), and even converged after
-    78-103 steps the penalty's slope held the fit 0.1-0.3% above them; on measured
-    paper_white the loss fell by 0.13%.  Its BFGS model starts from the identity, so the
-    variables are u scaled by sqrt(diag(J^T J)) at u0, and the loss by its value there."""
-    import scipy.optimize
-
-    full_pass, albedo_at = _compiled_full_pass(layout, metric_name), _compiled_albedo(layout)
-    dtype = u0.dtype
-    diagonal = np.diag(np.asarray(report(u0, problem)["normal"]))
-    scale = np.sqrt(np.maximum(diagonal, 1e-12 * max(diagonal.max(), 0.0)))
-    scale = np.where(scale > 0, scale, 1.0)
-    base = max(float(full_pass(u0, problem)["loss"]) ** 2, np.finfo(float).tiny)
-
-    def objective(v):
-        at = full_pass(jnp.asarray(v / scale, dtype), problem)
-        value, gradient = float(at["loss"]) ** 2 / base, 2.0 * np.asarray(at["gradient"], float) / scale / base
-        if not (np.isfinite(value) and np.all(np.isfinite(gradient))):
-            # A trial point whose model overflowed: its line search steps back from it.
-            return OVERFLOWED_LOSS, np.zeros_like(v)
-        return value, gradient
-
-    def albedo_values(v):
-        """rho at v, without the Jacobian: SLSQP asks for the values at every point its line
-        searches try, the Jacobian only where an iteration lands."""
-        return np.asarray(_albedo_on_grid(layout.compiled_to_model(jnp.asarray(v / scale, dtype)))[0], float).ravel()
-
-    def albedo_jacobian(v):
-        return np.asarray(albedo_at(jnp.asarray(v / scale, dtype))[1], float) / scale
-
-    constraint = {"type": "ineq", "fun": lambda v: 1.0 - albedo_values(v), "jac": lambda v: -albedo_jacobian(v)}
-    solved = scipy.optimize.minimize(objective, np.asarray(u0, float) * scale, jac=True, method="SLSQP",
-                                     constraints=[constraint],
-                                     options={"ftol": ENERGY_FTOL, "maxiter": ENERGY_MAX_ITERATIONS})
-    u = jnp.asarray(solved.x / scale, dtype)
-    if not (np.all(np.isfinite(np.asarray(u))) and solved.fun < OVERFLOWED_LOSS):
-        return u0, "nonfinite", int(solved.nit), solved.message
-    status = {0: "successful", 9: "nonlinear_max_steps_reached"}.get(solved.status, "stagnation")
-    return u, status, int(solved.nit), solved.message
 
 
 @program("errors")
@@ -798,29 +745,32 @@ def fit(
     # The largest sample set short of all of them (the subset's, else the scout's): the lobe
     # report needs the shape of the data, not every sample.
     reduced_problem = problems[stage_data[1][0] if len(stage_data) > 2 else stage_data[0][0]]
-    _, rho, theta_at = (np.asarray(v) for v in _albedo_on_grid(fitted))
+    rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
     energy_record = {"max_albedo": rho.tolist(), "theta_deg": np.degrees(theta_at).tolist(), "constrained": False}
     if energy and rho.max() > 1.0 + constraints.SLACK:
         t_energy = time.perf_counter()
-        # On the subset where there is one (within its sampling error of every sample's
-        # optimum), else on every sample; from the fit scaled onto the bound, a feasible start.
-        energy_problem, energy_samples = ((problems["subset"], dict(stage_data)["subset"].n) if "subset" in problems
-                                          else (problem, stage.n))
+        compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
+                             max(atol, EARLY_ATOL), energy=True)
+        # From the fit scaled onto the bound: from the unconstrained optimum the first step
+        # overshot far inside and the penalty solve crawled back along the bound, unconverged
+        # after 64 steps; from the bound it converges in 23-49 steps, at a lower loss (measured
+        # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
         entries = init._scale_entries(fitted, problems["scout"].geometry)
         u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
-        u, energy_status, steps, message = _energy_solve(layout, metric.name, u, energy_problem, report)
+        u_new, result, steps, _, _ = compiled["solve"](u, problems["scout"])
+        u, penalty_status = _finite_or(u_new, u, _status_name(result))
         fitted = layout.compiled_to_model(u)
-        rho = np.asarray(_albedo_on_grid(fitted)[1])
+        rho = np.asarray(_max_albedo(fitted)[0])
         if rho.max() > 1.0 + constraints.SLACK:
             fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
             u = layout.compiled_to_unconstrained(fitted)
-        _, rho, theta_at = (np.asarray(v) for v in _albedo_on_grid(fitted))
+        rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         stats = None
         # The fit's status stays the data solve's: the scaling meets the bound whatever the
-        # constrained solve did, whose own status says how close to its optimum it came.
-        stages.append({"stage": "energy", "samples": energy_samples, "iterations": steps,
-                       "status": "nonfinite" if energy_status == "nonfinite" else status, "solver": "slsqp",
-                       "solver_status": energy_status, "solver_message": message, "loss_value": None,
+        # penalty solve did, whose own status says how close to the constrained optimum it came.
+        stages.append({"stage": "energy", "samples": stage_data[0][1].n, "iterations": int(steps),
+                       "status": "nonfinite" if penalty_status == "nonfinite" else status,
+                       "penalty_status": penalty_status, "loss_value": None,
                        "time_s": time.perf_counter() - t_energy})
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
@@ -870,7 +820,7 @@ def fit(
     )
 
 
-_albedo_on_grid = Program(constraints.albedo_on_grid, "albedo on grid")
+_max_albedo = Program(constraints.max_albedo, "max albedo")
 
 
 @program("lobe terms", static_argnums=(2,))
