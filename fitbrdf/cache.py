@@ -50,11 +50,7 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     the folder, or None when it is switched off or cannot be created."""
     if path is None:
         path = os.environ.get("FITBRDF_CACHE_DIR", default_cache_dir())
-    if not path:
-        return None
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:  # a read-only home: fitting works without the cache
+    if not path or _made_folder(path) is None:  # off, or a read-only home: fitting works without it
         return None
     import jax
 
@@ -62,11 +58,12 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     global _program_dir
-    _program_dir = _writable_folder(os.path.join(path, "programs"))
+    _program_dir = _made_folder(os.path.join(path, "programs"))
     return path
 
 
-def _writable_folder(path: str) -> str | None:
+def _made_folder(path: str) -> str | None:
+    """path, made if missing; None where it cannot be."""
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:
