@@ -203,9 +203,7 @@ class Program:
                 serialised, skeleton = pickle.load(handle)
             exported = export.deserialize(serialised)
             return _Stored(jax.jit(exported.call), jax.tree.structure(skeleton))
-        except FileNotFoundError:
-            pass
-        except Exception:  # noqa: BLE001 - a truncated or foreign file, whatever it raises: traced again and kept anew
+        except Exception:  # noqa: BLE001 - not kept yet, or a truncated or foreign file: traced and kept anew
             pass
         out_tree = []
 
@@ -233,15 +231,13 @@ def program(key, static_argnums=()):
 
 
 def _write_atomically(path: str, blob: bytes) -> None:
-    """Written beside and renamed into place: a reader sees the whole file or none (another
-    process may be writing the same program)."""
-    temporary = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+    """Through fitbrdf.io's write-then-rename: a reader (another process may be writing the
+    same program) sees the whole file or none; on a full or read-only disk it is not kept."""
+    from .errors import FitbrdfError
+    from .io.atomic import atomic_output
+
     try:
-        with open(temporary, "wb") as handle:
+        with atomic_output(path) as temporary, open(temporary, "wb") as handle:
             handle.write(blob)
-        os.replace(temporary, path)
-    except OSError:  # a full or read-only disk: the program is just not kept
-        try:
-            os.remove(temporary)
-        except OSError:
-            pass
+    except (OSError, FitbrdfError):
+        pass
