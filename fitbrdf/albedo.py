@@ -456,7 +456,12 @@ def _lobe_albedo(lobe, theta, phi, orders, kind, width):
     if width is None:
         rules = [_product_nodes(theta, phi, order, even) for order in orders]
     else:
-        width = jnp.asarray(width, theta.dtype)
+        # The nodes follow the peak's width, which follows the parameters; their derivatives
+        # are the integrand's at fixed nodes.  Differentiated through the placement, the
+        # energy penalty's Jacobian (Lambert+GGX, 16 angles) cost 30 ms against 11 ms and
+        # compiled for 7.1 s against 3.9 s, and differed from this by 3e-8 of itself: the
+        # placement moves the discretisation, not the integral.
+        width = jax.lax.stop_gradient(jnp.asarray(width, theta.dtype))
         rules = [_half_vector_nodes(theta, phi, width, order, even, _cornered(lobe)) for order in orders]
     return _integrate(lobe, tuple(rules), "product" if width is None else "half_vector", kind), rules[-1].spread
 

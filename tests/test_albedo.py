@@ -233,6 +233,23 @@ def test_albedo_at_order_has_finite_gradients_proportional_in_the_scale():
     np.testing.assert_allclose(np.asarray(grads.ks), np.asarray(jnp.sum(value)) / 0.7, rtol=1e-12)
 
 
+@pytest.mark.parametrize("alpha", [0.2, 0.02])
+def test_albedo_at_order_derivative_in_the_width_is_the_integrals(alpha):
+    """The nodes follow the peak's width but are not differentiated: the derivative in alpha
+    at the penalty's order is the converged integral's, from central differences."""
+    import equinox as eqx
+
+    theta, phi = jnp.asarray(ANGLES), jnp.full(ANGLES.shape, PHI)
+    base = lobe("ggx", {"ks": 0.7, "alpha": alpha, "f0": 0.5})
+    at_order = lambda a: albedo_at_order(eqx.tree_at(lambda m: m.alpha, base.lobes[0], a), theta, phi, 1)[:, 0]  # noqa: E731
+    derivative = np.asarray(jax.jacfwd(at_order)(jnp.asarray(alpha)))
+    converged = lambda a: directional_albedo(  # noqa: E731
+        lobe("ggx", {"ks": 0.7, "alpha": a, "f0": 0.5}), ANGLES, PHI, tol=1e-8).value[:, 0]
+    h = 1e-2 * alpha
+    reference = (converged(alpha + h) - converged(alpha - h)) / (2.0 * h)
+    np.testing.assert_allclose(derivative, reference, rtol=0, atol=5e-3 * np.abs(reference).max())
+
+
 def test_albedo_curve_and_bihemispherical_albedo_agree():
     model = material_model(MATERIALS["plastic"])
     curve = albedo_curve(model, 9)

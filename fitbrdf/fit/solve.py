@@ -73,8 +73,11 @@ CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 # scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
 # the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
 # data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
-# constrained optimum is far away and LM walks slowly along the bound; 64 steps cap that.
-ENERGY_MAX_STEPS = 64
+# constrained optimum is far away and LM walks slowly along the bound.  On synthetic
+# Lambert+GGX data with albedo up to 1.2 at grazing, the bound drives f0 to 1 through its sine
+# map in 76 steps, where a cap of 64 left losses up to 0.4% higher (0.0015581 against
+# 0.0015517); 128 steps cap the walk.
+ENERGY_MAX_STEPS = 128
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
 # reverse-mode gradient (4 ms).  The iterations start from the curvature the scout's solve
