@@ -148,12 +148,40 @@ class Program:
         self._name = f"{fun.__module__}.{getattr(fun, '__qualname__', repr(fun))}"
         self._key = f"{self._name}|{key!r}"
         self._stored: dict = {}
+        self._ahead: set = set()  # the signatures compile_ahead was given
         self._lock = threading.Lock()
         functools.update_wrapper(self, fun)
 
     def __call__(self, *args):
+        call, call_args, out_tree = self._target(args)
+        if out_tree is None:
+            return call(*call_args)
+        import jax
+
+        return jax.tree.unflatten(out_tree, call(*call_args))
+
+    def compile_ahead(self, *args) -> None:
+        """Compile the program for these arguments without running it, so that a later call
+        with arguments of the same shapes, dtypes and devices finds it compiled (a call
+        meanwhile waits for this compile rather than starting its own).  A fit's later stages
+        compile theirs on another thread while its first stage runs (fitbrdf.fit.solve)."""
+        import jax
+
+        leaves, in_tree = jax.tree.flatten([a for i, a in enumerate(args) if i not in self._static])
+        signature = (tuple(args[i] for i in self._static), in_tree,
+                     tuple((leaf.shape, leaf.dtype, getattr(leaf, "sharding", None)) for leaf in leaves))
+        with self._lock:
+            if signature in self._ahead:
+                return
+            self._ahead.add(signature)
+        call, call_args, _ = self._target(args)
+        call.lower(*call_args).compile()
+
+    def _target(self, args):
+        """(the jitted function to call, its arguments, the outputs' tree structure or None
+        where it returns them as they are)."""
         if _program_dir is None:
-            return self._jitted(*args)
+            return self._jitted, args, None
         import jax
 
         static = tuple(args[i] for i in self._static)
@@ -161,7 +189,7 @@ class Program:
         leaves, in_tree = jax.tree.flatten(dynamic)
         if not all(isinstance(leaf, jax.Array | np.ndarray) for leaf in leaves) or any(
                 isinstance(leaf, jax.core.Tracer) for leaf in leaves):
-            return self._jitted(*args)
+            return self._jitted, args, None
         avals = tuple((leaf.shape, leaf.dtype, bool(getattr(leaf, "weak_type", False))) for leaf in leaves)
         flags = tuple(getattr(jax.config, flag) for flag in _TRACING_FLAGS)
         memory_key = (static, in_tree, avals, flags)
@@ -173,8 +201,8 @@ class Program:
                     stored = self._stored[memory_key] = self._load_or_trace(static, dynamic, leaves, in_tree, avals,
                                                                            flags)
         if stored is False:  # this program cannot be kept
-            return self._jitted(*args)
-        return jax.tree.unflatten(stored.out_tree, stored.call(*leaves))
+            return self._jitted, args, None
+        return stored.call, leaves, stored.out_tree
 
     def cache_size(self) -> int:
         """How many programs this holds: kept ones, and those of jax.jit (store off or inside a trace)."""

@@ -106,3 +106,31 @@ def test_a_lobe_registered_from_outside_fitbrdf_keys_the_programs_by_its_source(
     monkeypatch.setattr(outside.OutsideLambert, "__module__", "defined_in_a_notebook")
     call()
     assert len(traces) == 3 and len(list(program_dir.iterdir())) == 2
+
+
+@pytest.mark.parametrize("kept", [True, False], ids=["kept", "jit"])
+def test_compile_ahead_compiles_without_running_and_the_call_compiles_nothing(kept, tmp_path, monkeypatch):
+    folder = tmp_path / "programs"
+    folder.mkdir()
+    monkeypatch.setattr(cache, "_program_dir", str(folder) if kept else None)
+    traces = []
+    # A shape no other test compiles, so that JAX's in-memory caches hold nothing for it.
+    x = jax.block_until_ready(jnp.arange(7.0) + (10.0 if kept else 20.0))
+    compiles = []
+
+    def on_event(event, seconds, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    try:
+        program = cache.Program(counted(traces), f"ahead {kept}", static_argnums=(1,))
+        program.compile_ahead(x, "triple")
+        assert len(compiles) == 1 and traces == ["triple"]
+        program.compile_ahead(x, "triple")
+        out = program(x, "triple")
+        assert len(compiles) == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
+    np.testing.assert_array_equal(out["scaled"], 3.0 * np.asarray(x))
+    assert len(list(folder.iterdir())) == (1 if kept else 0)

@@ -171,6 +171,9 @@ def _aligned_rows(a: np.ndarray, rows: np.ndarray, dtype) -> np.ndarray:
 _GATHERS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-gather")
 # Builds of problems beside a fit's earlier stages (fit): one per fit, two fits at once in a batch.
 _BUILDS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-build")
+# Compiles ahead of a fit's later stages (_compile_ahead); one thread: two fits at once in a
+# batch compile the same programs, which the second finds compiled.
+_AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="fitbrdf-compile")
 
 
 class _KeptGeometry:
@@ -239,6 +242,24 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
     if isinstance(stage, _Selection):
         _KeptGeometry.keep(samples, rows, dtype, geometry)
     return _Problem(geometry, value, prepared, scale)
+
+
+def _compile_ahead(layout: Layout, metric_name: str, start: LobeSum, later: dict, full_pass: Program,
+                   report: Program) -> None:
+    """Compile the programs of a fit's subset and polish stages and of its report, in the
+    order the fit needs them, while its scout stage runs: a fresh process compiled them one
+    after another with the second core idle (on the 2-core machine, 16 s of XLA compiles in a
+    cold fit of a MERL file).  A fit that reaches a program first compiles it itself, and
+    this skips it; the arguments stand in for the stages' by shape, dtype and device."""
+    u = layout.compiled_to_unconstrained(start)
+    model = layout.compiled_to_model(u)
+    subset, polish = later["subset"].result(), later["polish"].result()
+    full_pass.compile_ahead(u, subset)
+    full_pass.compile_ahead(u, polish)
+    _errors.compile_ahead(model, polish)
+    report.compile_ahead(u, subset)
+    _max_albedo.compile_ahead(model)
+    _lobe_terms.compile_ahead(model, subset, metric_name)
 
 
 def _on_device(device, build, *args):
@@ -676,17 +697,19 @@ def fit(
     curvature = None  # a _SubsetCurvature once the polish takes the subset's
     subset_curvature = None  # the curvature the subset stage ended with, for the polish
     problems = {}
-    # The last stage's problem (every sample) depends on the data alone: built beside the
-    # earlier stages, its gathers and compiled pass overlap their Python and small solves.
-    last_name, last_stage = stage_data[-1]
-    last_problem = (_BUILDS.submit(_on_device, jax.config.jax_default_device, _problem, last_stage, dtype, metric.name)
-                    if len(stage_data) > 1 else None)
+    # The later stages' problems depend on the data alone: built beside the scout stage, their
+    # gathers and compiled passes overlap its Python and small solves.
+    device = jax.config.jax_default_device
+    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name)
+             for name, stage in stage_data[1:]}
+    if "subset" in later and "polish" in later and solver == "lm":
+        _AHEAD.submit(_on_device, device, _compile_ahead, layout, metric.name, start, later,
+                      _compiled_full_pass(layout, metric.name), report)
     for index, (name, stage) in enumerate(stage_data):
         compiled = _compiled(layout, metric.name, solver,
                              *_stage_tolerances(name, index == len(stage_data) - 1, max_steps, rtol, atol))
         t_stage = time.perf_counter()
-        problem = problems[name] = (last_problem.result() if last_problem is not None and name == last_name
-                                    else _problem(stage, dtype, metric.name))
+        problem = problems[name] = later[name].result() if name in later else _problem(stage, dtype, metric.name)
         record = {"stage": name, "samples": stage.n}
         if u is None:
             starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
