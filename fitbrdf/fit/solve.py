@@ -174,6 +174,7 @@ _BUILDS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-b
 # Compiles ahead of a fit's later stages (_compile_ahead); one thread: two fits at once in a
 # batch compile the same programs, which the second finds compiled.
 _AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="fitbrdf-compile")
+_COMPILED_AHEAD: set = set()  # the kinds of fit (fit) whose programs were compiled ahead
 
 
 class _KeptGeometry:
@@ -697,12 +698,19 @@ def fit(
     curvature = None  # a _SubsetCurvature once the polish takes the subset's
     subset_curvature = None  # the curvature the subset stage ended with, for the polish
     problems = {}
-    # The later stages' problems depend on the data alone: built beside the scout stage, their
-    # gathers and compiled passes overlap its Python and small solves.
+    # The last stage's problem (every sample) depends on the data alone: built beside the
+    # earlier stages, its gathers and compiled pass overlap their Python and small solves.  The
+    # first fit of its kind also builds the subset's there, and compiles the later stages'
+    # programs beside the scout stage (_compile_ahead); later fits find them compiled, and a
+    # fit whose stages' programs are all compiled spent 5-10% more CPU time with the task.
     device = jax.config.jax_default_device
+    names = [name for name, _ in stage_data]
+    kind = (layout, metric.name, tuple((name, stage.n) for name, stage in stage_data), dtype, str(device))
+    ahead = solver == "lm" and names[1:] == ["subset", "polish"] and kind not in _COMPILED_AHEAD
     later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name)
-             for name, stage in stage_data[1:]}
-    if "subset" in later and "polish" in later and solver == "lm":
+             for name, stage in (stage_data[1:] if ahead else stage_data[1:][-1:])}
+    if ahead:
+        _COMPILED_AHEAD.add(kind)
         _AHEAD.submit(_on_device, device, _compile_ahead, layout, metric.name, start, later,
                       _compiled_full_pass(layout, metric.name), report)
     for index, (name, stage) in enumerate(stage_data):
