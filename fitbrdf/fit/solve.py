@@ -75,8 +75,8 @@ CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 # data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
 # constrained optimum is far away and LM walks slowly along the bound.  On synthetic
 # Lambert+GGX data with albedo up to 1.2 at grazing, the bound drives f0 to 1 through its sine
-# map in 76 steps, where a cap of 64 left losses up to 0.4% higher (0.0015581 against
-# 0.0015517); 128 steps cap the walk.
+# map in about 76 steps, where a cap of 64 left losses up to 7% higher (9 of the 100 files of
+# benchmarks/batch_merl.py: 0.010294 against 0.009570); 128 steps cap the walk.
 ENERGY_MAX_STEPS = 128
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
