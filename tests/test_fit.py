@@ -53,6 +53,32 @@ def test_log_metric_is_zero_on_identical_data_and_positive_otherwise(upper_grid)
     assert float(metric_error(METRICS["log"], 1.1 * f, f, cos_i, w)) > 0.0
 
 
+def test_log_and_cube_root_transforms_match_numpy_over_float64s_range():
+    # The log metric takes one logarithm of a ratio, the cube root a float32 seed and a Halley
+    # step (fitbrdf.fit.losses): both against numpy's log1p and cbrt, on values from below the
+    # cube root's knee to the largest float64.
+    rng = np.random.default_rng(3)
+    x = np.concatenate([np.exp(rng.uniform(np.log(1e-12), np.log(1.7e308), 20000)),
+                        [0.0, 1e-9, 1.0, 8.0, 27.0, 1e30, 1e90, np.finfo(float).max]])
+    ones = jnp.ones(x.size)
+    root = np.asarray(METRICS["cbrt"].difference(jnp.asarray(x)[:, None], 0.0, ones))[:, 0]
+    above = x > 1e-9
+    assert np.max(np.abs(root[above] / np.cbrt(x[above]) - 1.0)) < 1e-15
+    assert root[-6:-3].tolist() == [1.0, 2.0, 3.0]
+    slope = jax.vmap(jax.grad(lambda v: METRICS["cbrt"].difference(v[None, None], 0.0, jnp.ones(1))[0, 0]))(
+        jnp.asarray(x[:2000]))
+    moderate = above[:2000] & (x[:2000] < 1e300)
+    expected = np.cbrt(x[:2000][moderate]) / (3.0 * x[:2000][moderate])
+    assert np.max(np.abs(np.asarray(slope)[moderate] / expected - 1.0)) < 1e-10
+    f, y = x[:10000].reshape(-1, 2) % 1e6, x[10000:20000].reshape(-1, 2) % 1e6
+    cos_i = rng.uniform(0.0, 1.0, f.shape[0])
+    log = METRICS["log"]
+    difference = np.asarray(log.difference(jnp.asarray(f), log.prepare(jnp.asarray(y), jnp.asarray(cos_i)),
+                                           jnp.asarray(cos_i)))
+    expected = np.log1p(f * cos_i[:, None]) - np.log1p(y * cos_i[:, None])
+    assert np.max(np.abs(difference - expected)) < 4e-15
+
+
 def test_metric_names_and_aliases():
     assert get_metric("L2").name == "l2cos"
     with pytest.raises(KeyError, match="valid metrics: cbrt, l2cos, log, relative"):

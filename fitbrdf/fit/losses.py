@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 
 from ..errors import UnknownNameError
@@ -44,20 +45,45 @@ def _transform_metric(name, transform, description, reference) -> Metric:
     return Metric(name, transform, lambda f, prepared, cos_i: transform(f, cos_i) - prepared, description, reference)
 
 
-def _log_transform(f, cos_i):
-    return jnp.log1p(jnp.maximum(f * cos_i[..., None], 0.0))
+def _log_prepare(y, cos_i):
+    return 1.0 + jnp.maximum(y * cos_i[..., None], 0.0)
+
+
+def _log_difference(f, one_plus_y, cos_i):
+    # ln(1 + x) - ln(1 + y) as the logarithm of a ratio: a fit takes one logarithm per sample
+    # and step either way, but the data are prepared without one, and XLA's float64 log of
+    # the ratio ran in 0.7 of log1p's time on the CPU (3.3 million values).  Its rounding error
+    # is absolute (a few 1e-16), as the metric's difference is; log1p's precision near 0 only
+    # mattered against a difference that small.  Identical values give exactly 0.
+    return jnp.log((1.0 + jnp.maximum(f * cos_i[..., None], 0.0)) / one_plus_y)
 
 
 def _cosine_transform(f, cos_i):
     return f * cos_i[..., None]
 
 
+# The cube root's float32 seed works on float64's x scaled into float32's range: past each
+# threshold, x is multiplied by the factor, and the root by the cube root of its inverse.
+_CBRT_BANDS = tuple((10.0 ** (60 * k - 30), 10.0 ** (-60 * k), 10.0 ** (20 * k)) for k in range(1, 6))
+
+
 def _cube_root_transform(f, cos_i):
     x = jnp.maximum(f * cos_i[..., None], 0.0)
     above = x > _CBRT_KNEE
-    # exp(log(x) / 3) rather than cbrt: a third of the time on the CPU (XLA's cbrt is scalar),
-    # equal to a few ulp.
-    root = jnp.exp(jnp.log(jnp.where(above, x, _CBRT_KNEE)) / 3.0)
+    z, unscale = jnp.where(above, x, _CBRT_KNEE), 1.0
+    if x.dtype == jnp.float64:
+        scale, unscale = jnp.ones_like(x), jnp.ones_like(x)
+        for threshold, factor, inverse_root in _CBRT_BANDS:
+            band = z > threshold
+            scale, unscale = jnp.where(band, factor, scale), jnp.where(band, inverse_root, unscale)
+        z = z * scale
+    # A float32 root (7 digits) refined by one Halley step, whose error is the cube of its
+    # start's: within 8e-16 of the root (relative) over float64's range, in half the time of float64's
+    # exp(log(z) / 3) on the CPU (XLA's cbrt is slower still); the seed is held constant
+    # under differentiation, where Halley's step has the root's derivative to its accuracy.
+    seed = jax.lax.stop_gradient(jnp.exp(jnp.log(z.astype(jnp.float32)) / 3.0).astype(x.dtype))
+    cube = seed * seed * seed
+    root = seed * (cube + 2.0 * z) / (2.0 * cube + z) * unscale
     return jnp.where(above, root, x * _CBRT_KNEE ** (-2.0 / 3.0))
 
 
@@ -70,8 +96,8 @@ def _relative_difference(f, prepared, cos_i):
 
 
 METRICS: dict[str, Metric] = {
-    "log": _transform_metric(
-        "log", _log_transform,
+    "log": Metric(
+        "log", _log_prepare, _log_difference,
         "ln(1 + f cos theta_i): robust to the dynamic range of specular peaks",
         "Low et al. 2012",
     ),
