@@ -52,6 +52,26 @@ def test_optimum_on_a_bound_of_the_sine_map_is_reached():
     np.testing.assert_allclose(_forward(u[0], lo, hi), 1.0, atol=1e-9)
 
 
+def test_the_normal_equations_are_traced_once_and_evaluated_at_the_start_first():
+    # One copy of normal_at in the compiled program (the energy stage's holds the penalty's
+    # derivatives through the albedo quadrature); with no step allowed, the solve returns the
+    # start and its r.r, and a start whose residuals are not finite stops there.
+    residuals = lambda v: jnp.stack([10.0 * (v[1] - v[0] ** 2), 1.0 - v[0]])  # noqa: E731
+    traced = []
+
+    def normal_at(u):
+        traced.append(u)
+        return lm.normal_equations(lambda v, block: residuals(v), u, jnp.zeros((1, 1)))
+
+    jax.jit(lambda u: lm.solve(normal_at, _flat, u, 100, 1e-14, 1e-15)).trace(jnp.zeros(2))
+    assert len(traced) == 1
+    u, status, steps, sum_sq, _ = _solve(residuals, [-1.2, 1.0], max_steps=0)
+    assert (u.tolist(), status, steps) == ([-1.2, 1.0], "nonlinear_max_steps_reached", 0)
+    assert sum_sq == pytest.approx(100.0 * (1.0 - 1.44) ** 2 + 2.2**2, rel=1e-14)
+    u, status, steps, _, _ = _solve(lambda v: residuals(v) / (v[0] + 1.2), [-1.2, 1.0])
+    assert (u.tolist(), status, steps) == ([-1.2, 1.0], "nonfinite", 0)
+
+
 def test_blocks_sum_to_the_whole():
     rng = np.random.default_rng(5)
     x = jnp.asarray(rng.uniform(0.0, 2.0, size=(3 * lm.BLOCK,)))
