@@ -30,7 +30,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..cache import Program, program
-from ..geometry import local_geometry
 from ..io.samples import Samples
 from ..models import LobeSum
 from .losses import METRICS, Metric
@@ -258,26 +257,25 @@ def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, s
     return solved
 
 
-@program("geometry and slope", static_argnums=(3,))
-def _geometry_and_slope(wi, wo, y, metric_name: str):
-    """The samples' geometry and the metric's slope d'(y) at the data (one compiled program,
-    where eagerly each operation compiled on first use)."""
-    metric = METRICS[metric_name]
-    geometry = local_geometry(wi, wo)
-    prepared = metric.prepare(y, geometry.cos_i)
-    _, slope = jax.jvp(lambda f: metric.difference(f, prepared, geometry.cos_i), (y,), (jnp.ones_like(y),))
-    return geometry, slope
+@program("slope", static_argnums=(3,))
+def _slope(y, prepared, cos_i, metric_name: str):
+    """The metric's slope d'(y) at the data (one compiled program, where eagerly each operation
+    compiled on first use)."""
+    difference = METRICS[metric_name].difference
+    return jax.jvp(lambda f: difference(f, prepared, cos_i), (y,), (jnp.ones_like(y),))[1]
 
 
-def candidates(layout, start: LobeSum, scout: Samples, metric: Metric, features: Features,
-               keep_start: bool) -> np.ndarray:
+def candidates(layout, start: LobeSum, scout, metric: Metric, features: Features, keep_start: bool) -> np.ndarray:
     """N_CANDIDATES unconstrained starts (rows): (the start,) the data's estimate at several
-    widths and a roughness grid, each with its scale parameters solved for."""
-    geometry, slope = _geometry_and_slope(jnp.asarray(scout.wi), jnp.asarray(scout.wo), jnp.asarray(scout.value),
-                                          metric.name)
-    # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2.
-    sqrt_weight = np.sqrt(scout.weight)[:, None] * np.abs(np.asarray(slope))
-    y = scout.value
+    widths and a roughness grid, each with its scale parameters solved for.  scout: the scout
+    stage's problem (fitbrdf.fit.solve), whose geometry the fit computed already; its padding
+    has zero weight."""
+    geometry = scout.geometry
+    slope = _slope(scout.value, scout.prepared[metric.name], geometry.cos_i, metric.name)
+    # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2 (the
+    # residual scale is sqrt(w) up to a constant factor, which leaves the solutions as they are).
+    sqrt_weight = np.asarray(scout.scale)[:, None] * np.abs(np.asarray(slope))
+    y = np.asarray(scout.value)
 
     has_width = any(name in WIDTH_FROM_ALPHA for lobe in start.lobes for name in lobe.bounds)
     widths = [features.alpha * f for f in (1.0, 1.0 / 3.0, 3.0)] + list(ROUGHNESS_GRID) if has_width else [features.alpha]

@@ -720,7 +720,7 @@ def fit(
         problem = problems[name] = later[name].result() if name in later else _problem(stage, dtype, metric.name)
         record = {"stage": name, "samples": stage.n}
         if u is None:
-            starts = init.candidates(layout, start, stage, metric, features, keep_start=user_start)
+            starts = init.candidates(layout, start, problem, metric, features, keep_start=user_start)
             order = np.argsort(np.asarray(compiled["losses"](starts, problem)), kind="stable")
             chosen = starts[order[:n_starts]]
             # One start after another: vmapped, every start ran the slowest one's steps with both
