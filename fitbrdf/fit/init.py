@@ -274,8 +274,9 @@ def candidates(layout, start: LobeSum, scout, metric: Metric, features: Features
     slope = _slope(scout.value, scout.prepared[metric.name], geometry.cos_i, metric.name)
     # The metric linearised at the data: d(f) ~ d'(y) (f - y), so weights w d'(y)^2 (the
     # residual scale is sqrt(w) up to a constant factor, which leaves the solutions as they are).
-    sqrt_weight = np.asarray(scout.scale)[:, None] * np.abs(np.asarray(slope))
-    y = np.asarray(scout.value)
+    # In float64 whatever the fit's dtype: scipy's bounded least squares takes doubles only.
+    sqrt_weight = np.asarray(scout.scale, float)[:, None] * np.abs(np.asarray(slope, float))
+    y = np.asarray(scout.value, float)
 
     has_width = any(name in WIDTH_FROM_ALPHA for lobe in start.lobes for name in lobe.bounds)
     widths = [features.alpha * f for f in (1.0, 1.0 / 3.0, 3.0)] + list(ROUGHNESS_GRID) if has_width else [features.alpha]
