@@ -8,8 +8,9 @@
 illumination, "dh" the fraction of the light arriving from wi that is reflected; they are
 equal for reciprocal models.  Below, w is the given direction and v the integrated one.
 
-A model is integrated lobe by lobe (albedo is linear in the lobes), each by a rule made for
-its kind:
+A model is integrated lobe by lobe (albedo is linear in the lobes).  A lobe whose albedo has a
+closed form (`AbstractLobe.closed_form_albedo`: Lambert's is kd) gives it, exact and with no
+error; the others are integrated by a rule made for their kind:
 
 - Lobes with a width (a bounded scale parameter: alpha, an exponent, ...) peak where the half
   vector h of (v, w) is the normal, and sharply: alpha = 1e-3 puts the lobe within a
@@ -28,7 +29,7 @@ its kind:
   where an arc opens or closes, and the arcs' ends at the cut, get nodes clustered towards
   the square-root corners there; full rings get the midpoint rule (a periodic integrand).
   Lobes with corners on known loci (`CORNERED`) have their rings cut there instead.
-- Lobes without one (Lambert, Oren-Nayar, ...) are smooth in v, apart from corners where
+- Lobes without one (Oren-Nayar, ...) are smooth in v, apart from corners where
   theta_v = theta and where v is at 90 degrees of azimuth from w (max(cos_i, cos_o) and
   max(0, cos(phi_i - phi_o)) in Oren-Nayar): a Gauss-Legendre product rule in (theta_v,
   phi_v - phi_w), split at those corners, graded away from theta_v = theta on the scale of
@@ -450,6 +451,9 @@ def _cornered(lobe) -> bool:
 def _lobe_albedo(lobe, theta, phi, orders, kind, width):
     """(N, len(orders), C) albedo of one lobe at orders of its rule, given its `lobe_width`,
     and the last order's spread (N,) (`_graded_pieces`); traceable."""
+    closed = lobe.closed_form_albedo(jnp.cos(theta))
+    if closed is not None:
+        return jnp.repeat(closed[:, None], len(orders), axis=1), jnp.zeros_like(theta)
     even = lobe.isotropic
     if even:
         phi = jnp.zeros_like(phi)

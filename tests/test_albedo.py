@@ -56,12 +56,18 @@ def lobe(name, params, n_channels=1):
 
 
 def test_lambert_albedo_is_kd():
+    """In closed form (exact, zero error, and zero at the horizon, as f is), and by the product
+    rule that lobes without a width are integrated with, which it integrates to rounding."""
     kd = np.array([0.2, 0.5, 0.9])
     model = make_model("lambert", {"lambert.kd": kd}, n_channels=3)
     for kind in ("hd", "dh"):
-        rho = directional_albedo(model, ANGLES, PHI, order=TOP, kind=kind)
-        np.testing.assert_allclose(rho.value, np.broadcast_to(kd, rho.value.shape), rtol=0, atol=1e-12)
-        assert np.all(rho.error <= 1e-12)
+        rho = directional_albedo(model, np.append(ANGLES, 0.5 * np.pi), PHI, kind=kind)
+        np.testing.assert_array_equal(rho.value, np.vstack([np.broadcast_to(kd, (ANGLES.size, 3)), np.zeros((1, 3))]))
+        np.testing.assert_array_equal(rho.error, 0.0)
+        theta, phi = jnp.asarray(ANGLES), jnp.full(ANGLES.shape, PHI)
+        nodes = albedo._product_nodes(theta, phi, albedo.PRODUCT_ORDERS[TOP], True)
+        integrated = albedo._integrate(model.lobes[0], (nodes,), "product", kind)[:, 0]
+        np.testing.assert_allclose(integrated, np.broadcast_to(kd, integrated.shape), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", sorted(LOBES))

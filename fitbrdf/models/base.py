@@ -78,6 +78,12 @@ class AbstractLobe(eqx.Module):
     def __call__(self, wi, wo):
         return self.eval(local_geometry(wi, wo))
 
+    def closed_form_albedo(self, cos_theta):
+        """rho_hd and rho_dh (..., C) at the polar angles of these cosines, where the lobe has
+        them in closed form: fitbrdf.albedo takes them instead of a quadrature.  None where it
+        has not."""
+        return None
+
     @property
     def separate_channels(self) -> bool:
         """Whether the shape parameters hold one value per channel (decided by their shapes,
