@@ -98,7 +98,7 @@ def test_a_second_fit_process_traces_none_of_the_fits_programs(tmp_path):
         assert proc.returncode == 0, proc.stderr
     traced = set(re.findall(r"Finished tracing (\S+) for", proc.stderr))
     assert "call" in traced
-    fit_programs = {"on_leaves", "solve_lm", "loss", "full_pass", "report", "_errors", "_derived",
+    fit_programs = {"on_leaves", "solve_lm", "loss", "full_pass", "report", "_error_sums", "_derived",
                     "max_albedo", "_lobe_terms", "_geometry_and_slope", "to_model", "unconstrained_of_physical"}
     assert not traced & fit_programs, traced
 

@@ -418,6 +418,53 @@ def test_the_subset_stage_reaches_the_optimum_levenberg_marquardt_reaches(monkey
     assert newton.loss_value == pytest.approx(damped.loss_value, rel=1e-12)
 
 
+def test_the_polish_on_chunks_of_the_subsets_size_agrees_with_one_problem(monkeypatch):
+    """Split into chunks of the subset's size (solve._problem, as a MERL file's polish is),
+    every sample's problem gives the fit of one problem to rounding; also on read-only
+    directions, whose chunks' geometry is kept for the next fit, and with bins missing there."""
+    import dataclasses
+
+    from fitbrdf.fit import solve
+    from fitbrdf.io.samples import freeze
+
+    entry = MATERIALS["plastic"]
+    # The grid and preset of the subset-stage test above: the fits reuse its compiled programs.
+    samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=2)
+    whole = fit(samples, entry["model"], "log", preset="fast", energy=False)
+    built = []
+    problem = solve._problem
+
+    def recorded(stage, dtype, metric_name, chunk=None):
+        built.append((chunk, problem(stage, dtype, metric_name, chunk)))
+        return built[-1][1]
+
+    monkeypatch.setattr(solve, "_problem", recorded)
+    monkeypatch.setattr(solve, "CHUNK_MIN", 1 << 14)
+    monkeypatch.setattr(solve, "CHUNKS_MIN", 2)
+    shared = dataclasses.replace(samples, wi=freeze(samples.wi.copy()), wo=freeze(samples.wo.copy()))
+    valid, value = shared.valid.copy(), shared.value.copy()
+    valid[np.random.default_rng(5).choice(np.flatnonzero(valid), 40, replace=False)] = False
+    holes = dataclasses.replace(shared, value=value, valid=valid)
+    fresh_holes = dataclasses.replace(holes, wi=holes.wi.copy(), wo=holes.wo.copy())
+    fits = {name: fit(data, entry["model"], "log", preset="fast", energy=False)
+            for name, data in [("chunked", samples), ("shared", shared), ("kept", shared), ("holes", holes),
+                               ("fresh holes", fresh_holes)]}
+    chunked = [result for chunk, result in built if chunk is not None]
+    assert len(chunked) == 5 and all(isinstance(p, tuple) and len(p) == -(-samples.n_valid // (1 << 14))
+                                     for p in chunked)
+    assert all(piece.value.shape[0] == 1 << 14 for piece in chunked[0])
+    assert chunked[2][0].geometry is chunked[1][0].geometry and chunked[3][0].geometry is chunked[1][0].geometry
+    for name in ("chunked", "shared", "kept"):
+        result = fits[name]
+        assert [s["iterations"] for s in result.stages] == [s["iterations"] for s in whole.stages], name
+        assert result.loss_value == pytest.approx(whole.loss_value, rel=1e-12), name
+        for key, v in whole.params().items():
+            np.testing.assert_allclose(result.params()[key], v, rtol=1e-9, err_msg=f"{name} {key}")
+    assert fits["holes"].loss_value == pytest.approx(fits["fresh holes"].loss_value, rel=1e-12)
+    for key, v in fits["fresh holes"].metrics.items():
+        assert fits["holes"].metrics[key] == pytest.approx(v, rel=1e-12), key
+
+
 def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     # A MERL file's samples share one read-only grid: the geometry of the fit on every sample is
     # kept for the next fit (fitbrdf.fit.solve._KeptGeometry), also for a file with a few bins
@@ -434,7 +481,7 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     shared = dataclasses.replace(samples, wi=freeze(samples.wi.copy()), wo=freeze(samples.wo.copy()))
     first = fit(shared, entry["model"], "log", energy=False)
     kept = solve._KeptGeometry._kept
-    assert kept is not None and kept[0]() is shared.wi and kept[3].size == shared.n_valid
+    assert kept is not None and kept[0]() is shared.wi and kept[4].size == shared.n_valid
     again = fit(shared, entry["model"], "log", energy=False)
     assert again.loss_value == first.loss_value and solve._KeptGeometry._kept is kept
 

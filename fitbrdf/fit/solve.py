@@ -28,7 +28,7 @@ from ..geometry import LocalGeometry, local_geometry
 from ..io.samples import Samples, is_frozen
 from ..models import LobeSum, make_model
 from . import constraints, init, lm, lobes, uncertainty
-from .losses import METRICS, get_metric, residual_scale
+from .losses import METRICS, get_metric
 from .result import FitResult
 from .transforms import Layout
 
@@ -90,6 +90,11 @@ ENERGY_MAX_STEPS = 128
 # compiled for 1.6 s.  Where the iterations do not lower the loss or do not converge,
 # Levenberg-Marquardt takes over from the lowest loss reached.
 SUBSET_NEWTON_MAX_ITERATIONS = 16
+# The polish's problem on every sample is split into chunks of the subset's padded size
+# (`_problem`) where that is at least CHUNK_MIN samples, so that its passes are the subset's
+# programs (fewer, larger chunks: each is a call), and where every sample fills at least
+# CHUNKS_MIN chunks, so that padding to whole chunks wastes no more than bucketing does.
+CHUNK_MIN, CHUNKS_MIN = 1 << 15, 16
 
 
 def _bucket(n: int) -> int:
@@ -189,17 +194,19 @@ class _KeptGeometry:
     """
 
     MAX_UNUSED = 1.0 / 16.0
-    _kept = None  # (weak references to wi and wo, dtype, rows (sorted), geometry of the padded rows)
+    # (weak references to wi and wo, dtype, chunk, rows (sorted), geometry of the padded rows:
+    # a tuple of the chunks' where the problem is split, `_problem`)
+    _kept = None
 
     @classmethod
-    def find(cls, samples: Samples, rows: np.ndarray, dtype):
+    def find(cls, samples: Samples, rows: np.ndarray, dtype, chunk):
         """(rows kept, geometry, positions of `rows` in the rows kept or None where they are
         all of them), or None."""
         kept = cls._kept
         if kept is None:
             return None
-        wi_ref, wo_ref, kept_dtype, kept_rows, geometry = kept
-        if wi_ref() is not samples.wi or wo_ref() is not samples.wo or kept_dtype != dtype:
+        wi_ref, wo_ref, kept_dtype, kept_chunk, kept_rows, geometry = kept
+        if wi_ref() is not samples.wi or wo_ref() is not samples.wo or (kept_dtype, kept_chunk) != (dtype, chunk):
             return None
         if rows.size == kept_rows.size:
             return (kept_rows, geometry, None) if np.array_equal(rows, kept_rows) else None
@@ -209,17 +216,23 @@ class _KeptGeometry:
         return (kept_rows, geometry, where) if np.array_equal(kept_rows[where], rows) else None
 
     @classmethod
-    def keep(cls, samples: Samples, rows: np.ndarray, dtype, geometry: LocalGeometry) -> None:
+    def keep(cls, samples: Samples, rows: np.ndarray, dtype, chunk, geometry) -> None:
         if is_frozen(samples.wi) and is_frozen(samples.wo) and np.all(rows[1:] > rows[:-1]):
-            cls._kept = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, rows, geometry)
+            cls._kept = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, rows, geometry)
 
 
-def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
+def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | None = None):
+    """The stage's _Problem, or with `chunk`, a tuple of _Problems of `chunk` samples each
+    (`_over_chunks`), whose passes are the programs compiled for a subset of that size: split
+    so, a MERL file's problem on every sample compiled no programs of its own, where its
+    gradient pass and its geometry took 3 s of compiles (2-core CPU)."""
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
-    kept = _KeptGeometry.find(samples, rows, dtype) if isinstance(stage, _Selection) else None
+    # The residual scale's sum of the weights is taken over every sample, not per chunk.
+    total_weight = np.asarray(np.sum(samples.weight[rows]), dtype)
+    kept = _KeptGeometry.find(samples, rows, dtype, chunk) if isinstance(stage, _Selection) else None
     if kept is not None:
         kept_rows, geometry, where = kept
-        padded = np.concatenate([kept_rows, np.full(_bucket(kept_rows.size) - kept_rows.size, kept_rows[0])])
+        padded = _padded(kept_rows, chunk)
         if where is None:
             weight, value = _GATHERS.map(lambda a: _aligned_rows(a, padded, dtype), (samples.weight, samples.value))
             weight[kept_rows.size:] = 0.0
@@ -227,22 +240,61 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str) -> _Problem:
             weight, value = (_aligned_empty(shape, dtype) for shape in ((padded.size,), (padded.size, samples.n_channels)))
             weight[...], value[...] = 0.0, 0.0
             weight[where], value[where] = samples.weight[rows], samples.value[rows]
-        value = jax.device_put(value)
-        prepared, scale = _data_terms(value, jax.device_put(weight), geometry.cos_i, metric_name)
-        return _Problem(geometry, value, prepared, scale)
+        problems = []
+        for piece, piece_geometry in zip(_pieces(padded.size, chunk), geometry if chunk else (geometry,)):
+            piece_value = jax.device_put(value[piece])
+            prepared, scale = _data_terms(piece_value, jax.device_put(weight[piece]), total_weight,
+                                          piece_geometry.cos_i, metric_name)
+            problems.append(_Problem(piece_geometry, piece_value, prepared, scale))
+        return tuple(problems) if chunk else problems[0]
     n = rows.size
-    padded = np.concatenate([rows, np.full(_bucket(n) - n, rows[0])])
+    padded = _padded(rows, chunk)
     # Two threads: numpy's gathers release the GIL, and a MERL file's took 35 ms on one core, 22 on two.
     weight, wi, wo, value = _GATHERS.map(lambda a: _aligned_rows(a, padded, dtype),
                                          (samples.weight, samples.wi, samples.wo, samples.value))
     weight[n:] = 0.0
-    wi, wo, value = (jax.device_put(a) for a in (wi, wo, value))
-    geometry, prepared, scale = _derived(wi, wo, value, jax.device_put(weight), metric_name)
-    # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
-    geometry = geometry._replace(wi=wi, wo=wo)
+    problems = []
+    for piece in _pieces(padded.size, chunk):
+        piece_wi, piece_wo, piece_value = (jax.device_put(a[piece]) for a in (wi, wo, value))
+        geometry, prepared, scale = _derived(piece_wi, piece_wo, piece_value, jax.device_put(weight[piece]),
+                                             total_weight, metric_name)
+        # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
+        problems.append(_Problem(geometry._replace(wi=piece_wi, wo=piece_wo), piece_value, prepared, scale))
     if isinstance(stage, _Selection):
-        _KeptGeometry.keep(samples, rows, dtype, geometry)
-    return _Problem(geometry, value, prepared, scale)
+        _KeptGeometry.keep(samples, rows, dtype, chunk,
+                           tuple(p.geometry for p in problems) if chunk else problems[0].geometry)
+    return tuple(problems) if chunk else problems[0]
+
+
+def _padded(rows: np.ndarray, chunk: int | None) -> np.ndarray:
+    """rows padded (with its first) to a bucketed count (`_bucket`), or to whole chunks."""
+    size = _bucket(rows.size) if chunk is None else -(-rows.size // chunk) * chunk
+    return np.concatenate([rows, np.full(size - rows.size, rows[0])])
+
+
+def _pieces(n: int, chunk: int | None) -> list[slice]:
+    return [slice(None)] if chunk is None else [slice(start, start + chunk) for start in range(0, n, chunk)]
+
+
+def _over_chunks(program, first, problem):
+    """program(first, problem) (a dict of arrays), or where the problem is split into chunks,
+    its values summed over them (numpy arrays, added in the chunks' order)."""
+    if not isinstance(problem, tuple):
+        return program(first, problem)
+    parts = [program(first, piece) for piece in problem]
+    return {key: functools.reduce(np.add, (np.asarray(part[key]) for part in parts)) for key in parts[0]}
+
+
+def _full_pass_at(full_pass, u, problem):
+    """The minimised metric's error and its gradient at u (`_compiled_full_pass`), over
+    every chunk of a split problem."""
+    sums = _over_chunks(full_pass, u, problem)
+    return {"loss": jnp.sqrt(sums["sum_sq"]), "sum_sq": sums["sum_sq"], "gradient": sums["gradient"]}
+
+
+def _errors_at(model: LobeSum, problem) -> dict:
+    """Every metric's error (`_error_sums`), over every chunk of a split problem."""
+    return {name: np.sqrt(sum_sq) for name, sum_sq in _over_chunks(_error_sums, model, problem).items()}
 
 
 def _compile_ahead(layout: Layout, metric_name: str, start: LobeSum, later: dict, full_pass: Program,
@@ -255,9 +307,10 @@ def _compile_ahead(layout: Layout, metric_name: str, start: LobeSum, later: dict
     u = layout.compiled_to_unconstrained(start)
     model = layout.compiled_to_model(u)
     subset, polish = later["subset"].result(), later["polish"].result()
+    polish = polish[0] if isinstance(polish, tuple) else polish
     full_pass.compile_ahead(u, subset)
     full_pass.compile_ahead(u, polish)
-    _errors.compile_ahead(model, polish)
+    _error_sums.compile_ahead(model, polish)
     report.compile_ahead(u, subset)
     _max_albedo.compile_ahead(model)
     _lobe_terms.compile_ahead(model, subset, metric_name)
@@ -270,21 +323,24 @@ def _on_device(device, build, *args):
         return build(*args)
 
 
-def _prepared_and_scale(value, weight, cos_i, metric_name: str):
-    return {metric_name: METRICS[metric_name].prepare(value, cos_i)}, residual_scale(weight, value.shape[1])
+def _prepared_and_scale(value, weight, total_weight, cos_i, metric_name: str):
+    """The minimised metric's prepared data, and the residual scale sqrt(w / (C sum w))
+    (fitbrdf.fit.losses.residual_scale) with the sum of every sample's weights given."""
+    return {metric_name: METRICS[metric_name].prepare(value, cos_i)}, jnp.sqrt(weight / (value.shape[1] * total_weight))
 
 
-_data_terms = Program(_prepared_and_scale, "data terms", static_argnums=(3,))
+_data_terms = Program(_prepared_and_scale, "data terms", static_argnums=(4,))
 
 
-@program("derived", static_argnums=(4,))
-def _derived(wi, wo, value, weight, metric_name: str):
+@program("derived", static_argnums=(5,))
+def _derived(wi, wo, value, weight, total_weight, metric_name: str):
     """The geometry (but wi and wo), the prepared data and the residual scale, in one compiled
     pass over the samples (eager, the geometry of a MERL file took a second).  Only the
     minimised metric's data are prepared: preparing all four wrote 200 MB more per MERL file,
     which took longer than preparing the other three in the one pass that uses them."""
     geometry = local_geometry(wi, wo)
-    return (geometry._replace(wi=None, wo=None), *_prepared_and_scale(value, weight, geometry.cos_i, metric_name))
+    return (geometry._replace(wi=None, wo=None),
+            *_prepared_and_scale(value, weight, total_weight, geometry.cos_i, metric_name))
 
 
 def _scaled_difference(f, problem: _Problem, metric_name: str):
@@ -396,7 +452,7 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
     """One pass over every sample: the minimised metric's error and its gradient J^T r, by
     reverse mode over blocks of samples (about three model evaluations, where the Jacobian of
     the report costs a forward pass per parameter).  The other metrics wait for the final
-    parameters (`_errors`)."""
+    parameters (`_error_sums`)."""
     residuals = _compiled(layout, metric_name, "lm", 1, 1.0, 1.0)["residuals"]
 
     @program(("full pass", layout, metric_name))
@@ -406,19 +462,19 @@ def _compiled_full_pass(layout: Layout, metric_name: str):
             return 2.0 * sum_sq, gradient
 
         sum_sq, gradient = lm.sum_over_blocks(block_sums, problem, lm.PASS_BLOCK)
-        return {"loss": jnp.sqrt(sum_sq), "gradient": gradient}
+        return {"loss": jnp.sqrt(sum_sq), "sum_sq": sum_sq, "gradient": gradient}
 
     return full_pass
 
 
 @program("errors")
-def _errors(model: LobeSum, problem: _Problem):
-    """Every metric's error, in one pass over the samples (in blocks)."""
+def _error_sums(model: LobeSum, problem: _Problem):
+    """Every metric's squared error, in one pass over the samples (in blocks)."""
     def block_sums(block):
         f = model.eval(block.geometry)
         return {name: jnp.sum(_scaled_difference(f, block, name) ** 2) for name in METRICS}
 
-    return {name: jnp.sqrt(v) for name, v in lm.sum_over_blocks(block_sums, problem, lm.PASS_BLOCK).items()}
+    return lm.sum_over_blocks(block_sums, problem, lm.PASS_BLOCK)
 
 
 class _SubsetCurvature:
@@ -444,7 +500,7 @@ class _SubsetCurvature:
 
     def stats(self, u):
         """The full set's loss and gradient at u, and the steps' iteration matrix."""
-        full = self.full_pass(u, self.problems["polish"])
+        full = _full_pass_at(self.full_pass, u, self.problems["polish"])
         return {"loss": full["loss"], "gradient": full["gradient"], "hessian": self.iteration_matrix}
 
     def uncertainty(self, u):
@@ -707,7 +763,10 @@ def fit(
     names = [name for name, _ in stage_data]
     kind = (layout, metric.name, tuple((name, stage.n) for name, stage in stage_data), dtype, str(device))
     ahead = solver == "lm" and names[1:] == ["subset", "polish"] and kind not in _COMPILED_AHEAD
-    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name)
+    # The polish after a subset stage runs its passes on chunks of the subset's padded size.
+    chunk = _bucket(stage_data[1][1].n) if names[1:] == ["subset", "polish"] else 0
+    chunks = {"polish": chunk} if chunk >= CHUNK_MIN and data.n >= CHUNKS_MIN * chunk else {}
+    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name, chunks.get(name))
              for name, stage in (stage_data[1:] if ahead else stage_data[1:][-1:])}
     if ahead:
         _COMPILED_AHEAD.add(kind)
@@ -743,7 +802,7 @@ def fit(
             subset = dict(stage_data)["subset"]
 
             def final_at(u_at, problem=problem):
-                errors = _errors(layout.compiled_to_model(u_at), problem)
+                errors = _errors_at(layout.compiled_to_model(u_at), problem)
                 return {"loss": errors[metric.name], "errors": errors, "at": u_at}
 
             if subset_curvature is None or not np.all(np.isfinite(subset_curvature)):
@@ -813,7 +872,7 @@ def fit(
     # The last stage always holds every sample.
     if stats is None or "meat" not in stats:
         stats = curvature.uncertainty(u) if curvature else report(u, problem)
-    errors = {k: float(v) for k, v in (known_errors or _errors(fitted, problem)).items()}
+    errors = {k: float(v) for k, v in (known_errors or _errors_at(fitted, problem)).items()}
     if stages[-1]["loss_value"] is None:
         stages[-1]["loss_value"] = errors[metric.name]
     if not np.isfinite(errors[metric.name]):
