@@ -289,7 +289,7 @@ def _full_pass_at(full_pass, u, problem):
     """The minimised metric's error and its gradient at u (`_compiled_full_pass`), over
     every chunk of a split problem."""
     sums = _over_chunks(full_pass, u, problem)
-    return {"loss": jnp.sqrt(sums["sum_sq"]), "sum_sq": sums["sum_sq"], "gradient": sums["gradient"]}
+    return {**sums, "loss": np.sqrt(sums["sum_sq"])}
 
 
 def _errors_at(model: LobeSum, problem) -> dict:
