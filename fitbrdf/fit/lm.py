@@ -127,13 +127,12 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
         converged |= ~accept & (damping > LAMBDA_MAX)
         at_start = finite & (sum_sq <= tiny)
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        return dict(u=keep(s["trial"], s["u"]), trial=s["trial"], predicted=s["predicted"],
-                    sum_sq=keep(sum_sq, s["sum_sq"]), gradient=keep(gradient, s["gradient"]),
-                    normal=keep(normal, s["normal"]), damping=jnp.where(first, s["damping"], damping),
-                    growth=jnp.where(accept, 2.0, 2.0 * s["growth"]),
-                    scale2=jnp.where(first, jnp.diag(normal), s["scale2"]), steps=s["steps"] + 1,
-                    done=jnp.where(first, ~finite | at_start, converged),
-                    converged=jnp.where(first, at_start, converged))
+        return {**s, "u": keep(s["trial"], s["u"]), "sum_sq": keep(sum_sq, s["sum_sq"]),
+                "gradient": keep(gradient, s["gradient"]), "normal": keep(normal, s["normal"]),
+                "damping": jnp.where(first, s["damping"], damping), "growth": jnp.where(accept, 2.0, 2.0 * s["growth"]),
+                "scale2": jnp.where(first, jnp.diag(normal), s["scale2"]), "steps": s["steps"] + 1,
+                "done": jnp.where(first, ~finite | at_start, converged),
+                "converged": jnp.where(first, at_start, converged)}
 
     def step(s):
         s = evaluate(s)
