@@ -169,6 +169,39 @@ def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
         assert fast.metrics[name] == pytest.approx(independent, rel=1e-12), name
 
 
+def test_the_start_estimates_are_evaluated_in_one_shape_whatever_the_count_of_widths(monkeypatch):
+    """Widths that clip or coincide are dropped from the candidates (fitbrdf.fit.init); the
+    scale solve evaluates a fixed count of estimates, so that it compiles one program."""
+    import dataclasses
+
+    from fitbrdf.fit import init, solve
+
+    entry = MATERIALS["plastic"]
+    samples = synthesize(material_model(entry), (16, 16, 32), seed=3)
+    data = solve._prepare_data(samples, None, None)
+    start = make_model(entry["model"], n_channels=samples.n_channels)
+    layout = Layout.of(start)
+    problem = solve._problem(data.stratified(solve.SCOUT_SIZE, 0), jnp.float64, "log")
+    shapes = []
+    evaluate = init._batched_eval
+
+    def recorded(layout):
+        program = evaluate(layout)
+        return lambda x, geometry: (shapes.append(x.shape), program(x, geometry))[1]
+
+    monkeypatch.setattr(init, "_batched_eval", recorded)
+    features = init.estimate_features(samples)
+    counts = set()
+    for alpha in (0.05, 0.01, 1.0):  # 7, 5 and 6 distinct widths
+        before = len(shapes)
+        starts = init.candidates(layout, start, problem, get_metric("log"), dataclasses.replace(features, alpha=alpha),
+                                 False)
+        assert starts.shape[0] == init.N_CANDIDATES and np.all(np.isfinite(starts))
+        assert len(shapes) > before
+        counts.add(shapes[-1])
+    assert len(counts) == 1
+
+
 def test_cosine_l2_fit_recovers_plastic():
     entry = MATERIALS["plastic"]
     samples = read_samples(os.path.join(ROOT, "data_synthetic", "plastic.h5"))

@@ -49,6 +49,9 @@ WIDTH_FROM_ALPHA = {
 }
 DIFFUSE_PARAMETERS = ("kd", "rd")
 ROUGHNESS_GRID = (0.01, 0.03, 0.1, 0.3)
+# The estimate's width, a third and three times it, and the grid's.
+WIDTH_FACTORS = (1.0, 1.0 / 3.0, 3.0)
+MAX_WIDTHS = len(WIDTH_FACTORS) + len(ROUGHNESS_GRID)
 # Candidate count kept fixed (padded by repetition) so that the batched loss compiles once.
 N_CANDIDATES = 12
 _AFFINE_RTOL = 1e-6
@@ -238,9 +241,14 @@ def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, s
     zeros = estimates.copy()
     for entry in entries:
         zeros[:, entry.start:entry.start + entry.size] = 0.0
-    probes = [zeros] + [np.stack([_with_value(z, entry, 1.0) for z in zeros]) for entry in entries]
-    at = np.asarray(_batched_eval(layout)(jnp.asarray(np.concatenate(probes)), geometry))
-    at = at.reshape((len(probes), len(estimates)) + at.shape[1:])
+    probes = np.concatenate([zeros] + [np.stack([_with_value(z, entry, 1.0) for z in zeros]) for entry in entries])
+    # Evaluated as MAX_WIDTHS estimates (padded by repetition) whatever their count, so that
+    # the evaluation compiles once: widths that clip or coincide are dropped (`candidates`),
+    # and each other count compiled its own program (0.5 s on the 2-core CPU, in a fit of
+    # measured green cloth).
+    padded = np.concatenate([probes, np.repeat(probes[-1:], (len(entries) + 1) * MAX_WIDTHS - len(probes), axis=0)])
+    at = np.asarray(_batched_eval(layout)(jnp.asarray(padded), geometry))[:len(probes)]
+    at = at.reshape((len(entries) + 1, len(estimates)) + at.shape[1:])
     base, columns = at[0], at[1:] - at[0]
     lower = np.array([e.lower for e in entries], dtype=float)
     upper = np.array([np.inf if e.upper is None else e.upper for e in entries], dtype=float)
@@ -279,7 +287,7 @@ def candidates(layout, start: LobeSum, scout, metric: Metric, features: Features
     y = np.asarray(scout.value, float)
 
     has_width = any(name in WIDTH_FROM_ALPHA for lobe in start.lobes for name in lobe.bounds)
-    widths = [features.alpha * f for f in (1.0, 1.0 / 3.0, 3.0)] + list(ROUGHNESS_GRID) if has_width else [features.alpha]
+    widths = [features.alpha * f for f in WIDTH_FACTORS] + list(ROUGHNESS_GRID) if has_width else [features.alpha]
     widths = sorted({float(np.clip(a, 1e-3, 1.0)) for a in widths}, key=lambda a: abs(np.log(a / features.alpha)))
     estimates = np.stack([_with_estimates(layout, start, features, alpha) for alpha in widths])
     entries = _affine_scales(layout, estimates[0], geometry)
