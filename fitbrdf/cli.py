@@ -472,6 +472,9 @@ def _cmd_fit(args) -> int:
     from .errors import FitbrdfError
     from .models import parse_spec
 
+    from .fit.init import import_scale_solver_ahead
+
+    import_scale_solver_ahead()  # beside reading the file, and the fit's first programs
     paths, unmatched = _expand_inputs(args.files)
     parse_spec(args.model)
     options = _fit_options(args)

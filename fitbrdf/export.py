@@ -81,7 +81,6 @@ from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
-import scipy.optimize
 
 from .errors import FitbrdfError
 from .io import atomic_output, half_diff_grid
@@ -267,6 +266,10 @@ def _cos_nodes():
 def fit_conductor_fresnel(target) -> tuple[float, float, float]:
     """(eta, k, rms) of the conductor Fresnel closest to target(cos theta_d), cos in [0, 1],
     under the measure cos theta_d dcos theta_d; rms is the root mean square difference."""
+    # Imported here: scipy.optimize took 0.5-0.9 s of every command's start (the parser
+    # imports this module), `fitbrdf fit` included.
+    import scipy.optimize
+
     cos, w = _cos_nodes()
     t = np.asarray(target(cos), dtype=float)
     scale = np.sqrt(w / w.sum())

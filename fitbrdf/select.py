@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 import numpy as np
-import scipy.optimize
 
 from .compare import evaluation_time, parameter_count
 from .errors import FitbrdfError
@@ -182,6 +181,8 @@ def _order_by_cost(specs, data: Samples) -> list[Candidate]:
 def _pinned_fit(model, pinned: dict, data: Samples, measure, metric_name: str) -> tuple[float, float, dict]:
     """(error of `model`, error after re-solving every parameter but `pinned`, solved params)
     on `data` under the measure, by bounded scipy least squares from `model`'s values."""
+    import scipy.optimize  # here: 0.5-0.9 s of every command's start, as in fitbrdf.export
+
     metric = METRICS[metric_name]
     geometry = local_geometry(jnp.asarray(data.wi), jnp.asarray(data.wo))
     prepared = metric.prepare(jnp.asarray(data.value), geometry.cos_i)

@@ -200,6 +200,23 @@ def test_a_closed_stdout_ends_the_command_silently_with_the_pipe_code():
     assert proc.stderr == ""
 
 
+def test_the_parser_imports_no_scipy_and_a_fit_imports_its_solver_ahead_on_a_thread():
+    # scipy.optimize took 0.5-0.9 s of every command's start when the parser imported it (through
+    # fitbrdf.export and fitbrdf.select); a fit imports it beside its first work instead.
+    script = ("import sys, threading\n"
+              "from fitbrdf import cli\n"
+              "cli.build_parser()\n"
+              "assert not [m for m in sys.modules if m.startswith('scipy')], 'parser'\n"
+              "from fitbrdf.fit.init import import_scale_solver_ahead\n"
+              "import_scale_solver_ahead(); import_scale_solver_ahead()\n"
+              "threads = [t for t in threading.enumerate() if t.name == 'fitbrdf-import']\n"
+              "assert len(threads) == 1, threads\n"
+              "threads[0].join()\n"
+              "assert 'scipy.optimize' in sys.modules\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_json_output_is_strict_json_without_infinity_or_nan():
     from fitbrdf.cli import _json_text
 

@@ -727,6 +727,7 @@ def fit(
     solver converged; it never raises for a failed solve.
     """
     t0 = time.perf_counter()
+    init.import_scale_solver_ahead()
     metric = get_metric(loss)
     solver = get_solver(solver)
     if preset not in PRESETS:
