@@ -470,9 +470,8 @@ def _expand_inputs(patterns: list[str]) -> tuple[list[str], list[str]]:
 
 def _cmd_fit(args) -> int:
     from .errors import FitbrdfError
-    from .models import parse_spec
-
     from .fit.init import import_scale_solver_ahead
+    from .models import parse_spec
 
     import_scale_solver_ahead()  # beside reading the file, and the fit's first programs
     paths, unmatched = _expand_inputs(args.files)

@@ -242,7 +242,8 @@ def import_scale_solver_ahead() -> None:
     thread of its own, once per process.  The import took 0.5-0.9 s of every `fitbrdf fit`
     process on the 2-core CPU, most of it while the main thread read the file and loaded or
     compiled the first programs without the GIL: a cached `fitbrdf fit` of a MERL file took
-    0.85 s less (4 pairs).  The scale solve waits for it on the module's import lock."""
+    7.22 s against 7.79 s (means of five pairs, docs/benchmarks.md).  The scale solve waits
+    for it on the module's import lock."""
     if "scipy.optimize" in sys.modules or not _IMPORTING_AHEAD.acquire(blocking=False):
         return
 
