@@ -377,7 +377,8 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
         channels), every elementwise loop that computes them ran over a last axis of 3, and the
         forward-mode Jacobian of the scout's Levenberg-Marquardt steps (4,096 samples of
         measured paint) took 35-51 ms a solve against 66-101 ms, the report's 41-56 against
-        52-75 ms (min of 12, alternately); the reverse-mode gradient pass the same."""
+        52-75 ms (min of 12, alternately); the reverse-mode gradient pass the same.  As a
+        transpose (difference.T.ravel()) the scout's solve took 95-117 ms against 66-69 ms."""
         difference = _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name)
         return jnp.concatenate([difference[:, k] for k in range(difference.shape[1])])
 
