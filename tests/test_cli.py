@@ -217,6 +217,19 @@ def test_the_parser_imports_no_scipy_and_a_fit_imports_its_solver_ahead_on_a_thr
     assert proc.returncode == 0, proc.stderr
 
 
+def test_the_warm_up_beside_the_read_builds_the_parameter_maps_that_the_fit_then_finds():
+    from fitbrdf import make_model
+    from fitbrdf.fit.solve import warm_up
+    from fitbrdf.fit.transforms import Layout
+
+    spec, n_channels = "ward+lambert", 2  # a layout that no other test of this file builds
+    layout = Layout.of(make_model(spec, n_channels=n_channels))
+    maps = (layout.compiled_to_unconstrained, layout.compiled_to_model)
+    assert [m.cache_size() for m in maps] == [0, 0]
+    warm_up(spec, n_channels)
+    assert [m.cache_size() for m in maps] == [1, 1]
+
+
 def test_json_output_is_strict_json_without_infinity_or_nan():
     from fitbrdf.cli import _json_text
 

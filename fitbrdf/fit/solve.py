@@ -708,6 +708,15 @@ def _finite_or(u_new, u_old, status):
     return u_old, "nonfinite"
 
 
+def warm_up(model: str, n_channels: int) -> None:
+    """What a fit of `model` (a spec) on data of n_channels does first whatever the data:
+    its start model and its parameter maps' programs, built, loaded or compiled, so that the
+    fit finds them.  `fitbrdf fit` runs this while it reads the file."""
+    start = make_model(model, n_channels=n_channels)
+    layout = Layout.of(start)
+    jax.block_until_ready(layout.compiled_to_model(layout.compiled_to_unconstrained(start)))
+
+
 def fit(
     samples: Samples,
     model: str | LobeSum = "ggx+lambert",
