@@ -284,7 +284,7 @@ def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, s
             design = columns[:, w, :, c].T * sqrt_weight[:, c:c + 1]
             if np.any(design):
                 rhs = (y[:, c] - base[w, :, c]) * sqrt_weight[:, c]
-                scales[:, c] = scipy.optimize.lsq_linear(design, rhs, bounds=(lower, upper)).x
+                scales[:, c] = scipy.optimize.lsq_linear(design, rhs, bounds=(lower, upper), method="bvls").x
         for k, entry in enumerate(entries):
             solved[w] = _with_value(solved[w], entry, _interior(scales[k], (entry.lower, entry.upper)))
     return solved
