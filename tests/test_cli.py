@@ -200,13 +200,15 @@ def test_a_closed_stdout_ends_the_command_silently_with_the_pipe_code():
     assert proc.stderr == ""
 
 
-def test_the_parser_imports_no_scipy_and_a_fit_imports_its_solver_ahead_on_a_thread():
+def test_the_parser_imports_neither_scipy_nor_h5py_and_a_fit_imports_its_solver_ahead_on_a_thread():
     # scipy.optimize took 0.5-0.9 s of every command's start when the parser imported it (through
-    # fitbrdf.export and fitbrdf.select); a fit imports it beside its first work instead.
+    # fitbrdf.export and fitbrdf.select); a fit imports it beside its first work instead.  h5py
+    # (0.1 s) is for HDF5 files only.
     script = ("import sys, threading\n"
               "from fitbrdf import cli\n"
               "cli.build_parser()\n"
               "assert not [m for m in sys.modules if m.startswith('scipy')], 'parser'\n"
+              "assert not [m for m in sys.modules if m.startswith('h5py')], 'h5py'\n"
               "from fitbrdf.fit.init import import_scale_solver_ahead\n"
               "import_scale_solver_ahead(); import_scale_solver_ahead()\n"
               "threads = [t for t in threading.enumerate() if t.name == 'fitbrdf-import']\n"
