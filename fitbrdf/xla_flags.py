@@ -6,14 +6,22 @@ fitbrdf keeps its own).
 elementwise work that feeds them, to YNNPACK, which ran the passes of a fit over a MERL file
 at about half the speed of XLA's own fused loops (measured on the 2-core CPU of
 docs/benchmarks.md: every metric's error 115 -> 51 ms, a gradient pass 81 -> 37 ms, the warm
-fit of measured paint 0.71 -> 0.52 s).  An unknown flag aborts XLA, so it is added only for
-the jaxlib versions it was measured with; FITBRDF_XLA_FLAGS=0 leaves XLA_FLAGS alone.
+fit of measured paint 0.71 -> 0.52 s).
+
+--xla_cpu_use_fusion_emitters=false: XLA's loops emitted as before its fusion emitters, which
+compile slower for no faster code here: a cold `fitbrdf fit` of measured paint (no
+compilation cache) 13.31 and 14.21 s against 16.54 and 18.06 s, 20.6-21.3 s of CPU against
+25.6-29.1 s; warm, the programs of a fit of paint took 0.669 and 0.688 s against 0.710 and
+0.864 s, fits of three files within 6% either way, losses equal to 1e-15.
+
+An unknown flag aborts XLA, so they are added only for the jaxlib versions they were measured
+with; FITBRDF_XLA_FLAGS=0 leaves XLA_FLAGS alone.
 """
 from __future__ import annotations
 
 import os
 
-CPU_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "-reduce"}
+CPU_FLAGS = {"xla_cpu_experimental_ynn_fusion_type": "-reduce", "xla_cpu_use_fusion_emitters": "false"}
 TESTED_JAXLIB = ((0, 10), (0, 11))  # [from, to)
 
 
