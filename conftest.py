@@ -5,7 +5,7 @@ Outside the home folder, so that tests neither read nor fill a user's cache.
 
 fitbrdf's bytecode is compiled once, as installing a wheel does: under
 PYTHONDONTWRITEBYTECODE (set on the machines of docs/benchmarks.md) nothing writes it, and
-every process the tests start compiled fitbrdf's sources anew (0.4-0.6 s each there)."""
+every process the tests start compiled fitbrdf's sources anew (0.2-0.6 s each there)."""
 import compileall
 import os
 import tempfile

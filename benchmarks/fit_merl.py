@@ -56,6 +56,9 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
 
+    # This checkout's fitbrdf, as the child processes (cwd=ROOT) import: an installed one would
+    # time other code in-process and hand its XLA flags to the children.
+    sys.path.insert(0, ROOT)
     import jax
 
     jax.config.update("jax_enable_x64", True)
