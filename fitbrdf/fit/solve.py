@@ -180,11 +180,6 @@ _BUILDS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-b
 # batch compile the same programs, which the second finds compiled.
 _AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="fitbrdf-compile")
 _COMPILED_AHEAD: set = set()  # the kinds of fit (fit) whose programs were compiled ahead
-# The scout's starts, two at a time (fit): a start's Levenberg-Marquardt steps on the scout's
-# samples are small operations that leave the second core idle, and JAX ran the starts one
-# after another however they were dispatched (three starts on paint's 4,096 samples: 83 ms
-# dispatched together, 66 ms on two threads; the scout stage 175 -> 160 ms, median of ten).
-_STARTS = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="fitbrdf-starts")
 
 
 class _KeptGeometry:
@@ -319,11 +314,6 @@ def _compile_ahead(layout: Layout, metric_name: str, start: LobeSum, later: dict
     report.compile_ahead(u, subset)
     _max_albedo.compile_ahead(model)
     _lobe_terms.compile_ahead(model, subset, metric_name)
-
-
-def _solved_start(solve, u0, dtype, problem):
-    """solve(u0, problem), waited for on the calling thread (the scout's starts, `_STARTS`)."""
-    return jax.block_until_ready(solve(jnp.asarray(u0, dtype), problem))
 
 
 def _on_device(device, build, *args):
@@ -809,14 +799,10 @@ def fit(
             starts = init.candidates(layout, start, problem, metric, features, keep_start=user_start)
             order = np.argsort(np.asarray(compiled["losses"](starts, problem)), kind="stable")
             chosen = starts[order[:n_starts]]
-            # Each start its own solve: vmapped, every start ran the slowest one's steps with both
+            # One start after another: vmapped, every start ran the slowest one's steps with both
             # sides of every branch of the solver (measured 0.87 s against 0.45 s for three
             # starts on real paint).
-            # Compiled here first, so that the threads do not each compile it.
-            compiled["solve"].compile_ahead(jnp.asarray(chosen[0], dtype), problem)
-            solving = [_STARTS.submit(_on_device, device, _solved_start, compiled["solve"], u0, dtype, problem)
-                       for u0 in chosen]
-            solved = [future.result() for future in solving]
+            solved = [compiled["solve"](jnp.asarray(u0, dtype), problem) for u0 in chosen]
             losses = np.array([float(loss) if np.all(np.isfinite(np.asarray(u_k))) else np.inf
                                for u_k, _, _, loss, _ in solved])
             steps = [int(k) for _, _, k, _, _ in solved]
