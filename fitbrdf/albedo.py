@@ -462,9 +462,9 @@ def _lobe_albedo(lobe, theta, phi, orders, kind, width):
     else:
         # The nodes follow the peak's width, which follows the parameters; their derivatives
         # are the integrand's at fixed nodes.  Differentiated through the placement, the
-        # energy penalty's Jacobian (Lambert+GGX, 16 angles) cost 30 ms against 11 ms and
-        # compiled for 7.1 s against 3.9 s, and differed from this by 3e-8 of itself: the
-        # placement moves the discretisation, not the integral.
+        # Jacobian of the energy stage's albedo grid (Lambert+GGX, 16 angles) cost 30 ms
+        # against 11 ms and compiled for 7.1 s against 3.9 s, and differed from this by 3e-8 of
+        # itself: the placement moves the discretisation, not the integral.
         width = jax.lax.stop_gradient(jnp.asarray(width, theta.dtype))
         rules = [_half_vector_nodes(theta, phi, width, order, even, _cornered(lobe)) for order in orders]
     return _integrate(lobe, tuple(rules), "product" if width is None else "half_vector", kind), rules[-1].spread
@@ -477,7 +477,7 @@ def _orders(lobe):
 def albedo_at_order(lobe: AbstractLobe, theta, phi, order: int):
     """rho_hd (K, C) of one lobe at the directions (theta, phi) (K,), at index `order` of its
     rule's ladder: a fixed cost and no error estimate (`directional_albedo` gives one).
-    Traceable, and differentiable in the lobe's parameters (fits use it as a penalty)."""
+    Traceable, and differentiable in the lobe's parameters (a fit's energy stage uses it)."""
     return _lobe_albedo(lobe, jnp.asarray(theta), jnp.asarray(phi), (_orders(lobe)[order],), "hd",
                         lobe_width(lobe))[0][:, 0]
 
@@ -654,16 +654,23 @@ def albedo_curve(model, n_angles: int = 90, *, tol: float = 1e-4, order: int | N
     return AlbedoCurve(theta, *_hemisphere(model, theta, tol, order, n_theta, n_phi))
 
 
-def albedo_grid(model, n_angles: int = 32, theta_max: float = float(np.deg2rad(89.0)), n_phi: int = 8,
-                order: int = 1):
-    """(rho_hd (K, C), theta_o (K,)) on K = n_angles polar angles evenly spaced in [0, theta_max]
-    (times n_phi azimuths for anisotropic models), at a fixed order of each lobe's ladder and
-    without an error estimate.  Traceable: it can run inside a caller's jit."""
+def lobe_albedo_grids(model, n_angles: int = 32, theta_max: float = float(np.deg2rad(89.0)), n_phi: int = 8,
+                      order: int = 1):
+    """(each lobe's rho_hd (K, C), in a tuple; theta_o (K,)) on K = n_angles polar angles evenly
+    spaced in [0, theta_max] (times n_phi azimuths for anisotropic models), at a fixed order of
+    each lobe's ladder and without an error estimate.  Traceable: it can run inside a caller's jit."""
     n_az = 1 if all(lobe.isotropic for lobe in _lobes(model)) else n_phi
     dtype = _dtype(model)
     theta = jnp.repeat(jnp.linspace(0.0, theta_max, n_angles, dtype=dtype), n_az)
     phi = jnp.tile(2.0 * jnp.pi * jnp.arange(n_az, dtype=dtype) / n_az, n_angles)
-    return functools.reduce(jnp.add, [albedo_at_order(lobe, theta, phi, order) for lobe in _lobes(model)]), theta
+    return tuple(albedo_at_order(lobe, theta, phi, order) for lobe in _lobes(model)), theta
+
+
+def albedo_grid(model, n_angles: int = 32, theta_max: float = float(np.deg2rad(89.0)), n_phi: int = 8,
+                order: int = 1):
+    """(rho_hd (K, C), theta_o (K,)): the model's albedo on the angles of `lobe_albedo_grids`."""
+    per_lobe, theta = lobe_albedo_grids(model, n_angles, theta_max, n_phi, order)
+    return functools.reduce(jnp.add, per_lobe), theta
 
 
 def max_directional_albedo(model, n_angles: int = 32, theta_max: float = float(np.deg2rad(89.0)),

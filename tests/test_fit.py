@@ -372,6 +372,43 @@ def test_data_that_breaks_energy_conservation_gives_a_fit_with_albedo_at_most_on
     assert rho.value.max() <= 1.0 + 1e-4
 
 
+def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained_optimum_is(monkeypatch):
+    # The truth of benchmarks/batch_merl.py's synthetic-039: red and green break the bound; held
+    # to it, green's albedo moves the shape so that red's optimum is inside (albedo 0.977).
+    truth = {"lambert.kd": [0.338, 0.439, 0.241], "ggx.ks": [0.865, 0.936, 0.51], "ggx.alpha": 0.0312,
+             "ggx.f0": 0.765}
+    samples = synthesize(make_model("ggx+lambert", truth), (16, 8, 8))
+    result = fit(samples, "ggx+lambert", preset="exact")
+    rho = result.albedo["max_albedo"]
+    assert min(result.albedo["unconstrained_max_albedo"][:2]) > 1.05
+    assert rho[1] == pytest.approx(1.0, abs=2e-6) and rho[0] < 0.99, rho
+    # A local minimum over energy-conserving models: no nearby one projected onto the bound fits
+    # better (the solve's samples are these: fewer than the scout's).
+    from fitbrdf.fit.constraints import max_albedo, scale_down
+
+    layout = Layout.of(result.model)
+    x = layout.physical_vector(result.model)
+    metric = get_metric("log")
+    rng = np.random.default_rng(3)
+
+    def loss_at(model):
+        f = np.asarray(model(samples.wi, samples.wo))
+        return float(metric_error(metric, f, samples.value, samples.wi[:, 2], samples.weight))
+
+    assert loss_at(result.model) == pytest.approx(result.loss_value, rel=1e-12)
+    for _ in range(12):
+        model = layout.from_physical(jnp.asarray(x * (1.0 + 2e-3 * rng.normal(size=x.shape))))
+        model = scale_down(model, [(0, "ks"), (1, "kd")], np.asarray(max_albedo(model)[0]))
+        assert loss_at(model) >= result.loss_value * (1.0 - 1e-9)
+    # Without the check for a lower loss inside, the solve leaves red on the bound.
+    from fitbrdf.fit import solve
+
+    monkeypatch.setattr(solve, "ENERGY_RESTARTS", 0)
+    stuck = fit(samples, "ggx+lambert", preset="exact")
+    assert stuck.albedo["max_albedo"][0] == pytest.approx(1.0, abs=2e-6)
+    assert stuck.loss_value > 1.005 * result.loss_value
+
+
 def test_every_fit_reports_its_largest_albedo_and_where(small_plastic):
     result = fit(small_plastic, "ggx+lambert", preset="exact")
     from fitbrdf.albedo import directional_albedo

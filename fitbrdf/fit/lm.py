@@ -71,16 +71,12 @@ def jacobian(residuals, u):
     return jax.jacfwd(lambda v: (residuals(v),) * 2, has_aux=True)(u)
 
 
-def normal_equations(residuals, u, problem, extra=None):
-    """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples;
-    extra(u), if given, adds a few residuals that depend on u alone (the energy penalty)."""
+def normal_equations(residuals, u, problem):
+    """(r.r, J^T r, J^T J) of residuals(u, problem) (flat), summed over blocks of the samples."""
     def sums_of(jac, r):
         return r @ r, jac.T @ r, jac.T @ jac
 
-    sums = sum_over_blocks(lambda block: sums_of(*jacobian(lambda v: residuals(v, block), u)), problem)
-    if extra is not None:
-        sums = jax.tree.map(jnp.add, sums, sums_of(*jacobian(extra, u)))
-    return sums
+    return sum_over_blocks(lambda block: sums_of(*jacobian(lambda v: residuals(v, block), u)), problem)
 
 
 def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
@@ -99,7 +95,7 @@ def solve(normal_at, bend, u0, max_steps: int, rtol: float, atol: float):
     """
     tiny = atol * atol
     # The evaluation at u0 is the loop's first iteration rather than a call before it, so that
-    # normal_at (forward-mode derivatives over the samples, and the energy penalty's through
+    # normal_at (forward-mode derivatives over the samples, and the energy stage's through
     # the albedo quadrature) is traced and compiled once, not twice: the energy stage's solve
     # for Lambert+GGX compiled in 6.8-7.1 s against 9.9-10.4 s, the scout's in 2.4-2.8 s
     # against 3.0-3.4 s (2-core CPU).

@@ -69,15 +69,21 @@ GAP_ESTIMATE_MARGIN = 10.0
 # The fixed-point iterations of a polish step stop once the next would change its predicted
 # decrease by less than CORRECTED_RTOL of it.
 CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
-# The energy stage re-solves on the scout's samples with penalty residuals, from the fit
-# scaled onto the bound, and then scales the result onto the bound again.  On the 65,536 of
-# the subset it took twice the time for losses equal to 6e-4 (three MERL files).  Where the
-# data break energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the
-# constrained optimum is far away and LM walks slowly along the bound.  On synthetic
-# Lambert+GGX data with albedo up to 1.2 at grazing, the bound drives f0 to 1 through its sine
-# map in about 76 steps, where a cap of 64 left losses up to 7% higher (9 of the 100 files of
-# benchmarks/batch_merl.py: 0.010294 against 0.009570); 128 steps cap the walk.
+# The energy stage re-solves on the scout's samples with the model projected onto the bound
+# (fitbrdf.fit.constraints.feasible), from the fit's optimum, and projects the result.  On the
+# 30 files of benchmarks/batch_merl.py whose fits break the bound (10 measured, 20 synthetic),
+# it took 398 steps in all (3-39 a file) where the penalty it replaced took 1,278 (10-128), 4.9
+# s against 17.3 s, and every loss was lower (by 7.7e-7 to 12.6%): the penalty left the albedo
+# 5e-4 below the bound and stopped short of the constrained optimum.  Where the data break
+# energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the constrained optimum
+# is far away; 128 steps cap the solve.
 ENERGY_MAX_STEPS = 128
+# A channel projected onto the bound is checked for a lower loss INWARD_STEP of its scale
+# inside (_lower_inside), and the solve starts again from there for those that have one, up
+# to ENERGY_RESTARTS times: on synthetic-039 of the batch the first solve left the red channel
+# on the bound, 1.5% above the penalty's loss, where its optimum is at albedo 0.973; restarted
+# once, 0.23% below it.
+ENERGY_RESTARTS, INWARD_STEP = 2, 1e-3
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
 # reverse-mode gradient (4 ms).  The iterations start from the curvature the scout's solve
@@ -369,32 +375,41 @@ def _make_solver(name: str, rtol: float, atol: float):
 
 @functools.lru_cache(maxsize=64)
 def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int, rtol: float, atol: float,
-              energy: bool = False):
+              energy: tuple | None = None):
+    """The solve and the losses of starts at these settings; with `energy` (the scale
+    parameters of fitbrdf.fit.constraints.feasible), of the model projected onto the energy
+    bound, on a problem of one block (the scout's)."""
     settings = (layout, metric_name, solver_name, max_steps, rtol, atol, energy)
 
-    def data_residuals(u, problem):
+    def residuals_of(model, problem):
         """The scaled differences, flat, one channel after another: raveled as (samples,
         channels), every elementwise loop that computes them ran over a last axis of 3, and the
         forward-mode Jacobian of the scout's Levenberg-Marquardt steps (4,096 samples of
         measured paint) took 35-51 ms a solve against 66-101 ms, the report's 41-56 against
         52-75 ms (min of 12, alternately); the reverse-mode gradient pass the same.  As a
         transpose (difference.T.ravel()) the scout's solve took 95-117 ms against 66-69 ms."""
-        difference = _scaled_difference(layout.to_model(u).eval(problem.geometry), problem, metric_name)
+        difference = _scaled_difference(model.eval(problem.geometry), problem, metric_name)
         return jnp.concatenate([difference[:, k] for k in range(difference.shape[1])])
 
-    def penalty(u):
-        return constraints.penalty(layout.to_model(u))
+    def data_residuals(u, problem):
+        return residuals_of(layout.to_model(u), problem)
 
     def residuals(u, problem):
-        if not energy:
+        if energy is None:
             return data_residuals(u, problem)
-        return jnp.concatenate([data_residuals(u, problem), penalty(u)])
+        model, excess = constraints.feasible(layout.to_model(u), energy)
+        return jnp.concatenate([residuals_of(model, problem), excess])
+
+    def normal_at(v, problem):
+        if energy is None:
+            return lm.normal_equations(data_residuals, v, problem)
+        jac, r = lm.jacobian(lambda w: residuals(w, problem), v)
+        return r @ r, jac.T @ r, jac.T @ jac
 
     def solve_lm(u0, problem):
         """(u, status, steps, loss, the steps' curvature at u: Gauss-Newton's with the maps' own)."""
-        u, status, steps, sum_sq, curvature = lm.solve(
-            lambda v: lm.normal_equations(data_residuals, v, problem, penalty if energy else None),
-            layout.bend, u0, max_steps, rtol, atol)
+        u, status, steps, sum_sq, curvature = lm.solve(lambda v: normal_at(v, problem), layout.bend, u0, max_steps,
+                                                       rtol, atol)
         return u, status, steps, jnp.sqrt(sum_sq), curvature
 
     def solve_optimistix(u0, problem):
@@ -797,7 +812,8 @@ def fit(
         record = {"stage": name, "samples": stage.n}
         if u is None:
             starts = init.candidates(layout, start, problem, metric, features, keep_start=user_start)
-            order = np.argsort(np.asarray(compiled["losses"](starts, problem)), kind="stable")
+            scout_losses = functools.partial(_losses_padded, compiled["losses"], starts.shape[0])
+            order = np.argsort(scout_losses(starts, problem), kind="stable")
             chosen = starts[order[:n_starts]]
             # One start after another: vmapped, every start ran the slowest one's steps with both
             # sides of every branch of the solver (measured 0.87 s against 0.45 s for three
@@ -859,28 +875,33 @@ def fit(
     energy_record = {"max_albedo": rho.tolist(), "theta_deg": np.degrees(theta_at).tolist(), "constrained": False}
     if energy and rho.max() > 1.0 + constraints.SLACK:
         t_energy = time.perf_counter()
+        entries = tuple(init._scale_entries(fitted, problems["scout"].geometry))
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
-                             max(atol, EARLY_ATOL), energy=True)
-        # From the fit scaled onto the bound: from the unconstrained optimum the first step
-        # overshot far inside and the penalty solve crawled back along the bound, unconverged
-        # after 64 steps; from the bound it converges in 23-49 steps, at a lower loss (measured
-        # on three MERL files: log error 0.0774 -> 0.0456, 0.0694 -> 0.0522, 0.0224 -> 0.0214).
-        entries = init._scale_entries(fitted, problems["scout"].geometry)
-        u = layout.compiled_to_unconstrained(constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK)))
-        u_new, result, steps, _, _ = compiled["solve"](u, problems["scout"])
-        u, penalty_status = _finite_or(u_new, u, _status_name(result))
-        fitted = layout.compiled_to_model(u)
-        rho = np.asarray(_max_albedo(fitted)[0])
-        if rho.max() > 1.0 + constraints.SLACK:
-            fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
-            u = layout.compiled_to_unconstrained(fitted)
+                             max(atol, EARLY_ATOL), energy=entries)
+        # From the optimum itself: projected, it is the fit scaled onto the bound.
+        u_start, steps = u, 0
+        for restart in range(ENERGY_RESTARTS + 1):
+            u_new, result, taken, _, _ = compiled["solve"](u_start, problems["scout"])
+            steps += int(taken)
+            u, solve_status = _finite_or(u_new, u_start, _status_name(result))
+            fitted = layout.compiled_to_model(u)
+            rho = np.asarray(_max_albedo(fitted)[0])
+            if rho.max() > 1.0 + constraints.SLACK:
+                fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
+                u = layout.compiled_to_unconstrained(fitted)
+            inside = restart < ENERGY_RESTARTS and _lower_inside(layout, fitted, entries, rho, scout_losses,
+                                                                  problems["scout"])
+            if not np.any(inside):
+                break
+            u_start = layout.compiled_to_unconstrained(
+                constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         stats = None
-        # The fit's status stays the data solve's: the scaling meets the bound whatever the
-        # penalty solve did, whose own status says how close to the constrained optimum it came.
+        # The fit's status stays the data solve's: the projection meets the bound whatever the
+        # energy stage's solve did, whose own status says how close to the constrained optimum it came.
         stages.append({"stage": "energy", "samples": stage_data[0][1].n, "iterations": int(steps),
-                       "status": "nonfinite" if penalty_status == "nonfinite" else status,
-                       "penalty_status": penalty_status, "loss_value": None,
+                       "status": "nonfinite" if solve_status == "nonfinite" else status,
+                       "solve_status": solve_status, "loss_value": None,
                        "time_s": time.perf_counter() - t_energy})
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
@@ -931,6 +952,34 @@ def fit(
 
 
 _max_albedo = Program(constraints.max_albedo, "max albedo")
+
+
+def _losses_padded(losses: Program, rows: int, starts, problem) -> np.ndarray:
+    """losses(starts, problem) as numpy, with starts padded (by its first) to `rows`: the
+    scout's program, compiled for its starts' count, serves fewer."""
+    starts = np.asarray(starts)
+    padded = np.concatenate([starts, np.repeat(starts[:1], rows - starts.shape[0], axis=0)])
+    return np.asarray(losses(jnp.asarray(padded), problem))[:starts.shape[0]]
+
+
+def _lower_inside(layout: Layout, fitted: LobeSum, entries, rho, losses, problem) -> np.ndarray:
+    """(C,) bool: the channels that the energy stage left on the bound (rho, its albedo before
+    the last projection, over 1) whose loss is lower a step INWARD_STEP inside it.  The
+    projected solve cannot see that: beyond the bound its data residuals do not change along a
+    channel's scale, so a channel that went there while the shape parameters made its optimum
+    on the bound stays when they move it inside."""
+    on_bound = np.flatnonzero(rho > 1.0)
+    if on_bound.size == 0:
+        return np.zeros(rho.shape, bool)
+    models = [fitted]
+    for c in on_bound:
+        factor = np.ones(rho.shape)
+        factor[c] = 1.0 + INWARD_STEP
+        models.append(constraints.scale_down(fitted, entries, factor))
+    values = losses(np.stack([np.asarray(layout.compiled_to_unconstrained(m)) for m in models]), problem)
+    inside = np.zeros(rho.shape, bool)
+    inside[on_bound] = values[1:] < values[0]
+    return inside
 
 
 @program("lobe terms", static_argnums=(2,))
