@@ -7,16 +7,16 @@ channel.  So:
 1. every fit measures its largest directional albedo on an angle grid (`max_albedo`);
 2. if that exceeds 1, the fit is solved again on the scout's samples, from its optimum, with
    the model of every step projected onto the bound (`feasible`): its scale parameters
-   divided, per channel, by the largest albedo where that is over 1, rho from the albedo
-   quadrature at a fixed order (differentiable in the parameters).  The data residuals are
-   the projected model's, so the solve minimises the loss over energy-conserving models, with
-   the bound held exactly at every step.  What the projection cannot reach (a lobe without a
-   scale parameter in which it is affine) gets penalty residuals ENERGY_WEIGHT (rho - 1)_+;
-3. the result is projected again (`scale_down`).
+   divided, per channel, by the factor that brings the albedo to 1 where it is over 1, rho
+   from the albedo quadrature at a fixed order (differentiable in the parameters).  The data
+   residuals are the projected model's, so the solve minimises the loss over energy-conserving
+   models, with the bound held exactly at every step.  What the projection cannot reach (the
+   albedo of a lobe without a scale parameter in which it is affine) gets penalty residuals;
+3. the result is projected again.
 
-The penalty this replaced, ENERGY_WEIGHT softplus(1e4 (rho - 1)) / 1e4 at every angle and
-channel, held the bound only as a stiff wall, which Levenberg-Marquardt walked along in small
-steps: 10-128 steps (the cap) on the 30 energy-breaking files of benchmarks/batch_merl.py.
+Those penalty residuals, on every lobe's albedo, were how the bound was held before: a stiff
+wall, which Levenberg-Marquardt walked along in small steps (10-128, the cap, on the 30
+energy-breaking files of benchmarks/batch_merl.py, against 3-39 projected).
 
 Data that is itself energy conserving never reaches step 2, so the common fit pays only the
 measurement.
@@ -26,6 +26,7 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -35,7 +36,12 @@ from .. import albedo
 # every registered lobe's albedo peaks (Ward and Oren-Nayar rise towards the horizon).
 N_ANGLES, N_AZIMUTHS, THETA_MAX = 16, 4, np.radians(89.0)
 ORDER = 1
-ENERGY_WEIGHT = 100.0
+# The lobes without a scale parameter in which they are affine get penalty residuals
+# ENERGY_WEIGHT softplus(SHARPNESS (rho - 1)) / SHARPNESS: smooth, turning over within
+# 1 / SHARPNESS of the bound (a hinge (rho - 1)_+ left Oren-Nayar's full model 2.2 times the
+# loss: Levenberg-Marquardt stalls at its corner).  Where they alone reach the bound, the lobes
+# with one keep at least MIN_ROOM of albedo to be scaled into.
+ENERGY_WEIGHT, SHARPNESS, MIN_ROOM = 100.0, 1e4, 1e-3
 # A measured maximum within this of 1 is quadrature error, not a violation.
 SLACK = 1e-6
 
@@ -49,17 +55,19 @@ def max_albedo(model):
 
 
 def feasible(model, entries):
-    """(the model with its scale parameters `entries` ((lobe index, name) pairs) divided, per
-    channel, by its largest albedo where that is over 1; penalty residuals (K C,) for the albedo
-    the projected model leaves over 1 + SLACK: that of lobes without a scale parameter).
-    Traceable."""
+    """(the model projected onto the bound: its scale parameters `entries` ((lobe index, name)
+    pairs) divided per channel by the factor (C,) that brings the albedo to at most 1 at every
+    angle, given that of the lobes without one; that factor, at least 1; penalty residuals (K C,)
+    for the albedo over 1 of the lobes without a scale parameter).  Traceable."""
     per_lobe, _ = albedo.lobe_albedo_grids(model, **_GRID)
-    factor = jnp.maximum(jnp.max(functools.reduce(jnp.add, per_lobe), axis=0), 1.0)
     scaled = {index for index, _ in entries}
-    left = functools.reduce(jnp.add, [rho / factor if k in scaled else rho for k, rho in enumerate(per_lobe)])
+    zero = jnp.zeros_like(per_lobe[0])
+    scalable = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k in scaled], zero)
+    fixed = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k not in scaled], zero)
+    factor = jnp.maximum(jnp.max(scalable / jnp.maximum(1.0 - fixed, MIN_ROOM), axis=0), 1.0)
     for index, name in entries:
         model = eqx.tree_at(lambda m: getattr(m.lobes[index], name), model, getattr(model.lobes[index], name) / factor)
-    return model, ENERGY_WEIGHT * jnp.maximum(left - (1.0 + SLACK), 0.0).ravel()
+    return model, factor, (ENERGY_WEIGHT / SHARPNESS) * jax.nn.softplus(SHARPNESS * (fixed - 1.0)).ravel()
 
 
 def scale_down(model, entries, factor):

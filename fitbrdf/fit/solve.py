@@ -84,6 +84,9 @@ ENERGY_MAX_STEPS = 128
 # on the bound, 1.5% above the penalty's loss, where its optimum is at albedo 0.973; restarted
 # once, 0.23% below it.
 ENERGY_RESTARTS, INWARD_STEP = 2, 1e-3
+# The projected albedo is 1 to rounding; the result's scale parameters are divided by
+# 1 + ROUNDING_MARGIN where it came out over 1.
+ROUNDING_MARGIN = 1e-9
 # The subset stage starts at the scout's optimum.  Each Levenberg-Marquardt step there costs a
 # forward-mode Jacobian of the subset (23 ms of 65,536 samples), a Newton iteration a
 # reverse-mode gradient (4 ms).  The iterations start from the curvature the scout's solve
@@ -397,7 +400,7 @@ def _compiled(layout: Layout, metric_name: str, solver_name: str, max_steps: int
     def residuals(u, problem):
         if energy is None:
             return data_residuals(u, problem)
-        model, excess = constraints.feasible(layout.to_model(u), energy)
+        model, _, excess = constraints.feasible(layout.to_model(u), energy)
         return jnp.concatenate([residuals_of(model, problem), excess])
 
     def normal_at(v, problem):
@@ -884,18 +887,19 @@ def fit(
             u_new, result, taken, _, _ = compiled["solve"](u_start, problems["scout"])
             steps += int(taken)
             u, solve_status = _finite_or(u_new, u_start, _status_name(result))
-            fitted = layout.compiled_to_model(u)
-            rho = np.asarray(_max_albedo(fitted)[0])
-            if rho.max() > 1.0 + constraints.SLACK:
-                fitted = constraints.scale_down(fitted, entries, rho * (1.0 + constraints.SLACK))
-                u = layout.compiled_to_unconstrained(fitted)
-            inside = restart < ENERGY_RESTARTS and _lower_inside(layout, fitted, entries, rho, scout_losses,
-                                                                  problems["scout"])
+            fitted, factor, _ = _feasible(layout.compiled_to_model(u), entries)
+            u = layout.compiled_to_unconstrained(fitted)
+            inside = restart < ENERGY_RESTARTS and _lower_inside(layout, fitted, entries, np.asarray(factor) > 1.0,
+                                                                  scout_losses, problems["scout"])
             if not np.any(inside):
                 break
             u_start = layout.compiled_to_unconstrained(
                 constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
+        if rho.max() > 1.0:  # by rounding, a few ulp
+            fitted = constraints.scale_down(fitted, entries, np.where(rho > 1.0, 1.0 + ROUNDING_MARGIN, 1.0))
+            u = layout.compiled_to_unconstrained(fitted)
+            rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         stats = None
         # The fit's status stays the data solve's: the projection meets the bound whatever the
         # energy stage's solve did, whose own status says how close to the constrained optimum it came.
@@ -952,6 +956,7 @@ def fit(
 
 
 _max_albedo = Program(constraints.max_albedo, "max albedo")
+_feasible = Program(constraints.feasible, "feasible", static_argnums=(1,))
 
 
 def _losses_padded(losses: Program, rows: int, starts, problem) -> np.ndarray:
@@ -962,22 +967,22 @@ def _losses_padded(losses: Program, rows: int, starts, problem) -> np.ndarray:
     return np.asarray(losses(jnp.asarray(padded), problem))[:starts.shape[0]]
 
 
-def _lower_inside(layout: Layout, fitted: LobeSum, entries, rho, losses, problem) -> np.ndarray:
-    """(C,) bool: the channels that the energy stage left on the bound (rho, its albedo before
-    the last projection, over 1) whose loss is lower a step INWARD_STEP inside it.  The
-    projected solve cannot see that: beyond the bound its data residuals do not change along a
-    channel's scale, so a channel that went there while the shape parameters made its optimum
-    on the bound stays when they move it inside."""
-    on_bound = np.flatnonzero(rho > 1.0)
+def _lower_inside(layout: Layout, fitted: LobeSum, entries, on_bound, losses, problem) -> np.ndarray:
+    """(C,) bool: the channels that the energy stage projected onto the bound (on_bound) whose
+    loss is lower a step INWARD_STEP of their scale inside it.  The projected solve cannot see
+    that: beyond the bound its data residuals do not change along a channel's scale, so a
+    channel that went there while the shape parameters made its optimum on the bound stays
+    when they move it inside."""
+    inside = np.zeros(on_bound.shape, bool)
+    on_bound = np.flatnonzero(on_bound)
     if on_bound.size == 0:
-        return np.zeros(rho.shape, bool)
+        return inside
     models = [fitted]
     for c in on_bound:
-        factor = np.ones(rho.shape)
+        factor = np.ones(inside.shape)
         factor[c] = 1.0 + INWARD_STEP
         models.append(constraints.scale_down(fitted, entries, factor))
     values = losses(np.stack([np.asarray(layout.compiled_to_unconstrained(m)) for m in models]), problem)
-    inside = np.zeros(rho.shape, bool)
     inside[on_bound] = values[1:] < values[0]
     return inside
 
