@@ -409,6 +409,23 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     assert stuck.loss_value > 1.005 * result.loss_value
 
 
+def test_the_scouts_losses_program_serves_any_number_of_starts_in_its_own_row_count():
+    # The energy stage's check (one row per channel on the bound, and the fit's) reuses the
+    # scout's compiled losses, whose row count is the candidates': more channels than that
+    # (spectral data) take more calls, never another shape.
+    from fitbrdf.fit.solve import _losses_padded
+
+    shapes = []
+
+    def losses(starts, problem):
+        shapes.append(starts.shape)
+        return jnp.sum(starts, axis=1)
+
+    starts = np.arange(14.0).reshape(7, 2)
+    np.testing.assert_array_equal(_losses_padded(losses, 3, starts, None), starts.sum(axis=1))
+    assert shapes == [(3, 2)] * 3
+
+
 def test_every_fit_reports_its_largest_albedo_and_where(small_plastic):
     result = fit(small_plastic, "ggx+lambert", preset="exact")
     from fitbrdf.albedo import directional_albedo

@@ -960,11 +960,15 @@ _feasible = Program(constraints.feasible, "feasible", static_argnums=(1,))
 
 
 def _losses_padded(losses: Program, rows: int, starts, problem) -> np.ndarray:
-    """losses(starts, problem) as numpy, with starts padded (by its first) to `rows`: the
-    scout's program, compiled for its starts' count, serves fewer."""
+    """losses(starts, problem) as numpy, `rows` starts at a time, the last call's padded (by its
+    first): the scout's program, compiled for its starts' count, serves any other."""
     starts = np.asarray(starts)
-    padded = np.concatenate([starts, np.repeat(starts[:1], rows - starts.shape[0], axis=0)])
-    return np.asarray(losses(jnp.asarray(padded), problem))[:starts.shape[0]]
+    values = []
+    for begin in range(0, starts.shape[0], rows):
+        part = starts[begin:begin + rows]
+        padded = np.concatenate([part, np.repeat(part[:1], rows - part.shape[0], axis=0)])
+        values.append(np.asarray(losses(jnp.asarray(padded), problem))[:part.shape[0]])
+    return np.concatenate(values)
 
 
 def _lower_inside(layout: Layout, fitted: LobeSum, entries, on_bound, losses, problem) -> np.ndarray:
