@@ -16,7 +16,7 @@ channel.  So:
 
 Those penalty residuals, on every lobe's albedo, were how the bound was held before: a stiff
 wall, which Levenberg-Marquardt walked along in small steps (10-128, the cap, on the 30
-energy-breaking files of benchmarks/batch_merl.py, against 3-39 projected).
+energy-breaking files of benchmarks/batch_merl.py, against 3-46 projected).
 
 Data that is itself energy conserving never reaches step 2, so the common fit pays only the
 measurement.

@@ -72,8 +72,8 @@ CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
 # The energy stage re-solves on the scout's samples with the model projected onto the bound
 # (fitbrdf.fit.constraints.feasible), from the fit's optimum, and projects the result.  On the
 # 30 files of benchmarks/batch_merl.py whose fits break the bound (10 measured, 20 synthetic),
-# it took 398 steps in all (3-39 a file) where the penalty it replaced took 1,278 (10-128), 4.9
-# s against 17.3 s, and every loss was lower (by 7.7e-7 to 12.6%): the penalty left the albedo
+# it took 393 steps in all (3-46 a file) where the penalty it replaced took 1,301 (10-128), 5.0
+# s against 17.3 s, and every loss was lower (by 8e-7 to 12.6%): the penalty left the albedo
 # 5e-4 below the bound and stopped short of the constrained optimum.  Where the data break
 # energy conservation badly (Cook-Torrance's albedo 2.4 at grazing) the constrained optimum
 # is far away; 128 steps cap the solve.
@@ -81,8 +81,8 @@ ENERGY_MAX_STEPS = 128
 # A channel projected onto the bound is checked for a lower loss INWARD_STEP of its scale
 # inside (_lower_inside), and the solve starts again from there for those that have one, up
 # to ENERGY_RESTARTS times: on synthetic-039 of the batch the first solve left the red channel
-# on the bound, 1.5% above the penalty's loss, where its optimum is at albedo 0.973; restarted
-# once, 0.23% below it.
+# on the bound, 1.3% above the penalty's loss, where its optimum is at albedo 0.973; restarted
+# once, 0.24% below it.
 ENERGY_RESTARTS, INWARD_STEP = 2, 1e-3
 # The projected albedo is 1 to rounding; the result's scale parameters are divided by
 # 1 + ROUNDING_MARGIN where it came out over 1.
