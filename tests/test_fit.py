@@ -488,6 +488,68 @@ def test_the_polish_goes_on_where_the_errors_pass_finds_a_decrease_other_than_pr
     assert (passes, steps, why) == (2, 2, "converged") and u < 1e-5
 
 
+def _stub_subset_curvature(subset_loss, difference, iteration_matrix):
+    """A fitbrdf.fit.solve._SubsetCurvature whose passes are closed forms: r.r / 2 of the
+    subset is subset_loss(u) and the full set's is subset_loss(u) + difference(u) (each
+    returning (value, gradient)); r.r is 2 (r.r / 2) + 1, so that the loss stays above 0."""
+    from fitbrdf.fit import solve
+
+    def full_pass(u, problem):
+        u = np.asarray(u)
+        value, gradient = subset_loss(u)
+        if problem == "polish":
+            extra, extra_gradient = difference(u)
+            value, gradient = value + extra, gradient + extra_gradient
+        return {"loss": np.sqrt(2.0 * value + 1.0), "sum_sq": 2.0 * value + 1.0, "gradient": gradient}
+
+    weight = np.ones(4)
+    return solve._SubsetCurvature(None, full_pass, {"subset": "subset", "polish": "polish"}, weight, weight,
+                                  np.asarray(iteration_matrix, float))
+
+
+def test_the_polish_learns_how_the_full_sets_curvature_differs_from_the_subsets(monkeypatch):
+    # Along a flat valley the subset's curvature is off by its sampling error: here the full
+    # set's r.r / 2 is the subset's plus -0.9 (u1 + 1/9)^2 / 2, whose curvature along u1 is 0.1
+    # where the subset's is 1, and whose optimum is u = (0, 1).  The first step, whose
+    # correction is linear, goes a tenth of the way; SR1's update from that step gives the
+    # next the difference's curvature, and it lands on the optimum.  Without the update the
+    # steps go 1 - 0.9^k of the way and stop at the cap short of it.
+    from fitbrdf.fit import solve
+
+    def subset_loss(u):  # a quartic along u0, so that each step's minimisation iterates
+        return 0.5 * u[0] ** 2 + 0.25 * u[0] ** 4 + 0.5 * u[1] ** 2, np.array([u[0] + u[0] ** 3, u[1]])
+
+    def difference(u):
+        return -0.45 * (u[1] + 1.0 / 9.0) ** 2, np.array([0.0, -0.9 * (u[1] + 1.0 / 9.0)])
+
+    def polish():
+        curvature = _stub_subset_curvature(subset_loss, difference, np.eye(2))
+        return solve._newton_steps(curvature.stats, jnp.asarray([0.3, 0.0]), 1e-12, 1e-30, None, curvature.step)
+
+    u, _, steps, why = polish()
+    assert why == "converged" and steps <= 4
+    np.testing.assert_allclose(np.asarray(u), [0.0, 1.0], atol=1e-6)
+    monkeypatch.setattr(solve._SubsetCurvature, "_learn_correction", lambda *args: None)
+    u, _, steps, why = polish()
+    assert why == "max steps" and abs(float(u[1]) - 1.0) > 0.1
+
+
+def test_a_polish_step_is_shortened_until_the_corrected_loss_falls():
+    # An iteration matrix 1e4 times too small sends the Newton step 1e4 too far, where the
+    # subset's quartic loss rises; the step is quartered until the corrected loss falls, and
+    # then iterates towards the minimum of the corrected loss (u = 0: no difference between
+    # the sets), within its count of passes.
+    subset_loss = lambda u: (0.25 * u[0] ** 4 + 0.005 * u[0] ** 2, np.array([u[0] ** 3 + 0.01 * u[0]]))  # noqa: E731
+    no_difference = lambda u: (0.0, np.zeros(1))  # noqa: E731
+    curvature = _stub_subset_curvature(subset_loss, no_difference, [[1e-4]])
+    u = jnp.asarray([1.0])
+    delta, predicted = curvature.step(u, curvature.stats(u))
+    start_loss = subset_loss(np.array([1.0]))[0]
+    assert abs(1.0 + float(delta[0])) < 0.05
+    assert predicted == pytest.approx(2.0 * (start_loss - subset_loss(1.0 + delta)[0]), rel=1e-12)
+    assert 0.9999 * 2.0 * start_loss < predicted < 2.0 * start_loss
+
+
 def test_the_subset_stage_reaches_the_optimum_levenberg_marquardt_reaches(monkeypatch):
     # The subset stage takes Newton's iterations with the scout's Hessian, and hands over to
     # Levenberg-Marquardt where they do not converge; with no iterations allowed, LM does it all.

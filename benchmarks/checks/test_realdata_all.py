@@ -1,10 +1,13 @@
-"""Real measurements: every material of tests/test_realdata.py converges (the suite runs two),
-and the subsampling presets reach the exact preset's loss (three fits of 137,100 samples);
-about two minutes on a 2-core CPU."""
+"""Real measurements: every material of tests/test_realdata.py converges (the suite runs one),
+the subsampling presets reach the exact preset's loss (three fits of 137,100 samples), and the
+default preset reaches it on two full MERL grids whose optimum lies on a bound; about three
+minutes on a 2-core CPU."""
 import numpy as np
 import pytest
 
-from test_realdata import CASES, check_converges, real_fit
+from test_realdata import CASES, REALDATA, check_converges, nbrdf, real_fit
+
+from fitbrdf import Samples, fit, half_diff_grid
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -32,3 +35,22 @@ def test_subsampling_presets_reach_the_exact_loss(preset):
         se = np.asarray(se)
         ratio = np.asarray(result.uncertainty["standard_errors"][key]) / se
         assert np.all((np.abs(ratio - 1.0) < 0.1) | (se < 1e-9)), (key, ratio)
+
+
+@pytest.mark.parametrize("name", ["rgl-isotropic/ilm_solo_m_68_rgb", "rgl-isotropic/chm_mint_rgb"])
+def test_the_default_preset_reaches_the_exact_loss_where_the_full_grids_optimum_is_far_along_a_valley(name):
+    # On the full MERL grid (1,096,216 samples; a 65,536-sample subset) the optimum of these
+    # two has f0 on its bound of 1, along a valley so flat that the subset's optimum sat at
+    # f0 = 0.973.  The polish's steps learn how the full set's curvature differs from the
+    # subset's (fitbrdf.fit.solve._SubsetCurvature): measured 2026-12-21, default / exact - 1 =
+    # +1.5e-11 (three steps) and -8.5e-12 (one), where steps without it stopped at +1.6e-5 and
+    # +5.9e-6.  The bound is the default preset's tolerance (1e-7 of r.r, half that of the loss).
+    wi, wo, weight, above = half_diff_grid(90, 90, 180)
+    wi, wo, weight = wi[above], wo[above], weight[above]
+    value = nbrdf.evaluate(nbrdf.load(str(REALDATA / f"{name}.h5")), wi, wo)
+    samples = Samples(wi, wo, value, weight, np.ones(len(wi), bool), source=name)
+    exact = fit(samples, "ggx+lambert", "log", preset="exact")
+    default = fit(samples, "ggx+lambert", "log", preset="default")
+    assert exact.converged and default.converged, default.stages
+    assert abs(exact.params()["ggx.f0"] - 1.0) < 1e-6
+    assert default.loss_value <= exact.loss_value * (1.0 + 5e-8), (default.loss_value, exact.loss_value)

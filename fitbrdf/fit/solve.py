@@ -66,9 +66,14 @@ POLISH_ATOL, POLISH_MAX_STEPS = 1e-8, 5
 NEWTON_FINAL_RTOL = 1e-3
 # What a polish step leaves to gain was up to six times its estimate (_newton_steps).
 GAP_ESTIMATE_MARGIN = 10.0
-# The fixed-point iterations of a polish step stop once the next would change its predicted
-# decrease by less than CORRECTED_RTOL of it.
-CORRECTED_MAX_ITERATIONS, CORRECTED_RTOL = 8, 1e-6
+# A polish step's iterations (_SubsetCurvature.step) stop once the next would change its
+# predicted decrease by less than CORRECTED_RTOL of it, or after CORRECTED_MAX_PASSES passes
+# over the subset (measured: 3-8 a step on real materials, 10-16 where the full set's optimum
+# lies along a flat valley far from the subset's).
+CORRECTED_MAX_PASSES, CORRECTED_RTOL = 16, 1e-6
+# SR1's update of the correction's curvature is skipped where the step and what the update
+# would add are this close to orthogonal (it would divide by rounding).
+SR1_SKIP = 1e-8
 # The energy stage re-solves on the scout's samples with the model projected onto the bound
 # (fitbrdf.fit.constraints.feasible), from the fit's optimum, and projects the result.  On the
 # 30 files of benchmarks/batch_merl.py whose fits break the bound (10 measured, 20 synthetic),
@@ -512,16 +517,21 @@ class _SubsetCurvature:
     squared: a subset weight stands for a whole block, so the subset's is rescaled by
     sum(w^2) over all samples / sum(W^2) over the subset's.
 
-    The steps' iteration matrix (`step`) is the curvature the subset stage ended with (BFGS's,
-    or Levenberg-Marquardt's J^T J with the maps' own): the fixed point of the iterations does
-    not depend on it, only how fast they reach it.  The subset's exact Hessian, a
-    forward-over-reverse program of its own, compiled for 1.4-1.9 s of every cold start.
+    The steps (`step`) minimise the subset's loss, corrected towards the full set's: their
+    iteration matrix starts as the curvature the subset stage ended with (BFGS's, or
+    Levenberg-Marquardt's J^T J with the maps' own) and is corrected by BFGS's update after
+    each iteration; the minimum does not depend on it, only how fast they reach it.  The
+    subset's exact Hessian, a forward-over-reverse program of its own, compiled for 1.4-1.9 s
+    of every cold start.
     """
 
     def __init__(self, report, full_pass, problems: dict, full_weight, subset_weight, iteration_matrix):
         self.report, self.full_pass, self.problems = report, full_pass, problems
         self.meat_factor = float(np.sum(full_weight**2) / np.sum(subset_weight**2))
-        self.iteration_matrix = iteration_matrix
+        self.iteration_matrix = np.asarray(iteration_matrix)
+        # The curvature of (r.r_full - r.r_subset) / 2, learnt from the steps taken (`step`).
+        self.correction_curvature = np.zeros_like(self.iteration_matrix)
+        self._last_start = None  # (u, full gradient, subset gradient) where the last step started
 
     def stats(self, u):
         """The full set's loss and gradient at u, and the steps' iteration matrix."""
@@ -542,25 +552,57 @@ class _SubsetCurvature:
         A Newton step is exact for a quadratic loss only: on measured data (bluebook,
         cardboard, amber citrine) one step from the subset's optimum left 1e-7 to 1e-5 of r.r
         to gain, where the Hessian's sampling error alone would leave 1e-10.  This step
-        minimises instead the subset's loss corrected to the full set's gradient at u,
-            r.r_subset(u + delta) / 2 + (g_full(u) - g_subset(u)) . delta,
-        by fixed-point iterations (the class notes' iteration matrix), a gradient pass over the
-        subset each: the subset's loss carries the curvature along the step and the terms
-        beyond it, to its sampling error.  The decrease it predicts is the corrected loss's."""
+        minimises instead the subset's loss corrected towards the full set's at u,
+            r.r_subset(u + delta) / 2 + (g_full(u) - g_subset(u)) . delta + delta . B delta / 2,
+        where B, the curvature of the difference between the two, is learnt from the steps
+        before (`_learn_correction`; zero at the first).  Quasi-Newton iterations (the class
+        notes' iteration matrix plus B), a gradient pass over the subset each, each taken only
+        if it lowers the corrected loss and quartered until it does: the subset's loss carries
+        the curvature along the step and the terms beyond it, to its sampling error.  The
+        decrease it predicts is the corrected loss's.
+
+        On measured rgl ilm_solo_m_68, whose full set's optimum has Schlick's f0 on its bound
+        (1) along a valley so flat that the subset's optimum sat at f0 = 0.973, fixed-point
+        iterations with a fixed matrix (the code before this) diverged, the step predicted a
+        rise and the polish stopped there, 1.6e-5 above the exact preset's loss; with the line
+        search and B it took three steps to within 1.5e-11."""
         problem = self.problems["subset"]
-        gradient, hessian = np.asarray(stats["gradient"]), self.iteration_matrix
+        gradient = np.asarray(stats["gradient"])
         at_u = self.full_pass(u, problem)
-        offset = gradient - np.asarray(at_u["gradient"])
+        subset_gradient = np.asarray(at_u["gradient"])
+        self._learn_correction(np.asarray(u), gradient, subset_gradient)
+        offset, bend = gradient - subset_gradient, self.correction_curvature
         base = float(at_u["loss"]) ** 2
-        delta = _newton_step(hessian, gradient)
-        for iteration in range(CORRECTED_MAX_ITERATIONS):
-            at = self.full_pass(jnp.asarray(np.asarray(u) + delta, u.dtype), problem)
-            predicted = base - float(at["loss"]) ** 2 - 2.0 * offset @ delta
-            residual = offset + np.asarray(at["gradient"])
-            correction = _newton_step(hessian, residual)
-            if not -residual @ correction > CORRECTED_RTOL * abs(predicted) or iteration + 1 == CORRECTED_MAX_ITERATIONS:
-                return delta, predicted
-            delta = delta + correction
+        delta, predicted, slope = np.zeros_like(gradient), 0.0, gradient
+        trial = _newton_step(self.iteration_matrix + bend, slope)
+        for _ in range(CORRECTED_MAX_PASSES - 1):
+            candidate = delta + trial
+            at = self.full_pass(jnp.asarray(np.asarray(u) + candidate, u.dtype), problem)
+            candidate_predicted = base - float(at["loss"]) ** 2 - 2.0 * offset @ candidate - candidate @ bend @ candidate
+            if not candidate_predicted > predicted:  # the corrected loss rose, or overflowed
+                trial = trial / 4.0
+                continue
+            candidate_slope = offset + np.asarray(at["gradient"]) + bend @ candidate
+            self.iteration_matrix = _bfgs_update(self.iteration_matrix, trial, candidate_slope - slope - bend @ trial)
+            delta, predicted, slope = candidate, candidate_predicted, candidate_slope
+            trial = _newton_step(self.iteration_matrix + bend, slope)
+            if not -slope @ trial > CORRECTED_RTOL * abs(predicted):
+                break
+        return delta, predicted
+
+    def _learn_correction(self, u, gradient, subset_gradient) -> None:
+        """SR1's update of B (`step`) to the change of g_full - g_subset since the last step
+        started: the subset's curvature is off by its sampling error, which along a flat valley
+        is as large as the valley's own, and the gradients the polish computes anyway measure
+        the difference along each step.  SR1, not BFGS: the difference need not curve upwards."""
+        if self._last_start is not None:
+            last_u, last_gradient, last_subset_gradient = self._last_start
+            step = u - last_u
+            miss = (gradient - last_gradient) - (subset_gradient - last_subset_gradient) - self.correction_curvature @ step
+            along = miss @ step
+            if abs(along) > SR1_SKIP * np.linalg.norm(miss) * np.linalg.norm(step):
+                self.correction_curvature = self.correction_curvature + np.outer(miss, miss) / along
+        self._last_start = (u, gradient, subset_gradient)
 
 
 def _newton_step(curvature: np.ndarray, gradient: np.ndarray) -> np.ndarray:
