@@ -532,6 +532,8 @@ class _SubsetCurvature:
         # The curvature of (r.r_full - r.r_subset) / 2, learnt from the steps taken (`step`).
         self.correction_curvature = np.zeros_like(self.iteration_matrix)
         self._last_start = None  # (u, full gradient, subset gradient) where the last step started
+        # (point, subset pass there) where the last step ended: where the next one starts.
+        self._last_end = None
 
     def stats(self, u):
         """The full set's loss and gradient at u, and the steps' iteration matrix."""
@@ -568,16 +570,19 @@ class _SubsetCurvature:
         search and B it took three steps to within 1.5e-11."""
         problem = self.problems["subset"]
         gradient = np.asarray(stats["gradient"])
-        at_u = self.full_pass(u, problem)
+        start = np.asarray(u)
+        ended_here = self._last_end is not None and np.array_equal(self._last_end[0], start)
+        at_u = self._last_end[1] if ended_here else self.full_pass(u, problem)
         subset_gradient = np.asarray(at_u["gradient"])
-        self._learn_correction(np.asarray(u), gradient, subset_gradient)
+        self._learn_correction(start, gradient, subset_gradient)
         offset, bend = gradient - subset_gradient, self.correction_curvature
         base = float(at_u["loss"]) ** 2
         delta, predicted, slope = np.zeros_like(gradient), 0.0, gradient
         trial = _newton_step(self.iteration_matrix + bend, slope)
         for _ in range(CORRECTED_MAX_PASSES - 1):
             candidate = delta + trial
-            at = self.full_pass(jnp.asarray(np.asarray(u) + candidate, u.dtype), problem)
+            point = jnp.asarray(start + candidate, u.dtype)
+            at = self.full_pass(point, problem)
             candidate_predicted = base - float(at["loss"]) ** 2 - 2.0 * offset @ candidate - candidate @ bend @ candidate
             if not candidate_predicted > predicted:  # the corrected loss rose, or overflowed
                 trial = trial / 4.0
@@ -585,6 +590,7 @@ class _SubsetCurvature:
             candidate_slope = offset + np.asarray(at["gradient"]) + bend @ candidate
             self.iteration_matrix = _bfgs_update(self.iteration_matrix, trial, candidate_slope - slope - bend @ trial)
             delta, predicted, slope = candidate, candidate_predicted, candidate_slope
+            self._last_end = (np.asarray(point), at)
             trial = _newton_step(self.iteration_matrix + bend, slope)
             if not -slope @ trial > CORRECTED_RTOL * abs(predicted):
                 break
