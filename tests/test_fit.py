@@ -409,6 +409,32 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     assert stuck.loss_value > 1.005 * result.loss_value
 
 
+def test_a_fit_whose_subset_optimum_breaks_the_bound_skips_the_polish_the_energy_stage_would_undo(monkeypatch):
+    # The energy stage solves again on the scout's samples from the fit's optimum: polished
+    # or not, it ends at the same constrained optimum, to its tolerance.
+    from fitbrdf.fit import solve
+
+    # Beckmann's lobe, which GGX fits only roughly: the subset's optimum is not every sample's.
+    truth = {"lambert.kd": [0.9, 0.9, 0.9], "beckmann.ks": [1.0, 1.0, 1.0], "beckmann.alpha": 0.2,
+             "beckmann.f0": 1.0}
+    samples = synthesize(make_model("beckmann+lambert", truth), (32, 32, 64), noise=0.02, seed=2)
+    skipped = fit(samples, "ggx+lambert", preset="fast")
+    assert [s["stage"] for s in skipped.stages] == ["scout", "subset", "polish", "energy"]
+    assert skipped.stages[2]["iterations"] == 0 and skipped.stages[2]["loss_value"] is None
+    assert max(skipped.albedo["max_albedo"]) <= 1.0 + 1e-6 and skipped.status == "successful"
+    # Its errors are every sample's, at the final model.
+    f = np.asarray(skipped.model(samples.wi, samples.wo))
+    keep = samples.valid
+    every = metric_error(get_metric("log"), f[keep], samples.value[keep], samples.wi[keep, 2], samples.weight[keep])
+    assert skipped.loss_value == pytest.approx(float(every), rel=1e-12)
+    # Polished (to a tolerance at which it takes a step here), then solved again.
+    monkeypatch.setattr(solve, "BOUND_SKIPS_POLISH", np.inf)
+    monkeypatch.setitem(solve.PRESETS, "fast", solve.PRESETS["fast"][:2] + (1e-10,))
+    polished = fit(samples, "ggx+lambert", preset="fast")
+    assert polished.stages[2]["iterations"] >= 1 and polished.stages[-1]["stage"] == "energy"
+    assert skipped.loss_value == pytest.approx(polished.loss_value, rel=1e-6)
+
+
 def test_the_scouts_losses_program_serves_any_number_of_starts_in_its_own_row_count():
     # The energy stage's check (one row per channel on the bound, and the fit's) reuses the
     # scout's compiled losses, whose row count is the candidates': more channels than that

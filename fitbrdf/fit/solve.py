@@ -89,6 +89,15 @@ ENERGY_MAX_STEPS = 128
 # on the bound, 1.3% above the penalty's loss, where its optimum is at albedo 0.973; restarted
 # once, 0.24% below it.
 ENERGY_RESTARTS, INWARD_STEP = 2, 1e-3
+# The polish is skipped where the subset's optimum has an albedo over 1 + BOUND_SKIPS_POLISH:
+# the energy stage solves again on the scout's samples from the fit's optimum, and the
+# subset's differs from the polished one by the subset's sampling error only.  On the 10 real
+# files of benchmarks/batch_merl.py that run the stage, the polish lowered the largest albedo
+# by 0.02-0.38%, so within 1% of the bound the polish runs: its optimum may be inside
+# (spectralon: 1.0040 at the subset's optimum, 1.0007 polished).  Skipped on the other 9,
+# their final losses moved by -1.9e-6 to +1.2e-5 (the energy solve's start changed), and the
+# warm fits of the batch's 30 energy-stage files took 16.9 s against 25.4 s.
+BOUND_SKIPS_POLISH = 1e-2
 # The projected albedo is 1 to rounding; the result's scale parameters are divided by
 # 1 + ROUNDING_MARGIN where it came out over 1.
 ROUNDING_MARGIN = 1e-9
@@ -884,20 +893,26 @@ def fit(
             record.update(iterations=steps, loss_value=loss_value, solver=used)
         elif name == "polish" and "subset" in problems:
             subset = dict(stage_data)["subset"]
-
-            def final_at(u_at, problem=problem):
-                errors = _errors_at(layout.compiled_to_model(u_at), problem)
-                return {"loss": errors[metric.name], "errors": errors, "at": u_at}
-
             if subset_curvature is None or not np.all(np.isfinite(subset_curvature)):
                 subset_curvature = np.asarray(report(u, problems["subset"])["normal"])  # another solver's stage
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problems, stage.weight,
                                          subset.weight, subset_curvature)
-            u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, polish_rtol), max(atol, POLISH_ATOL),
-                                                 final_at, curvature.step)
-            status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
-            record.update(iterations=steps, loss_value=float(stats["loss"]), solver="newton",
-                          curvature_samples=subset.n)
+            subset_albedo = float(np.max(np.asarray(_max_albedo(layout.compiled_to_model(u))[0])))
+            if energy and subset_albedo > 1.0 + BOUND_SKIPS_POLISH:
+                # The energy stage solves again from here, on the scout's samples: a polished
+                # optimum would only have been its start.
+                record.update(iterations=0, loss_value=None, solver="none: the energy stage follows",
+                              curvature_samples=subset.n)
+            else:
+                def final_at(u_at, problem=problem):
+                    errors = _errors_at(layout.compiled_to_model(u_at), problem)
+                    return {"loss": errors[metric.name], "errors": errors, "at": u_at}
+
+                u, stats, steps, why = _newton_steps(curvature.stats, u, max(rtol, polish_rtol),
+                                                     max(atol, POLISH_ATOL), final_at, curvature.step)
+                status = {"nonfinite": "nonfinite", "max steps": "nonlinear_max_steps_reached"}.get(why, "successful")
+                record.update(iterations=steps, loss_value=float(stats["loss"]), solver="newton",
+                              curvature_samples=subset.n)
         else:
             u_new, result, steps, loss_value, _ = compiled["solve"](u, problem)
             u, status = _finite_or(u_new, u, _status_name(result))
