@@ -897,10 +897,7 @@ def fit(
                 subset_curvature = np.asarray(report(u, problems["subset"])["normal"])  # another solver's stage
             curvature = _SubsetCurvature(report, _compiled_full_pass(layout, metric.name), problems, stage.weight,
                                          subset.weight, subset_curvature)
-            subset_albedo = np.asarray(_max_albedo(layout.compiled_to_model(u))[0]) if energy else None
-            if subset_albedo is not None and subset_albedo.max() > 1.0 + BOUND_SKIPS_POLISH:
-                # The energy stage solves again from here, on the scout's samples: a polished
-                # optimum would only have been its start.
+            if energy and np.max(np.asarray(_max_albedo(layout.compiled_to_model(u))[0])) > 1.0 + BOUND_SKIPS_POLISH:
                 record.update(iterations=0, loss_value=None, solver="none: the energy stage follows",
                               curvature_samples=subset.n)
             else:
