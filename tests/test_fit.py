@@ -435,6 +435,36 @@ def test_a_fit_whose_subset_optimum_breaks_the_bound_skips_the_polish_the_energy
     assert skipped.loss_value == pytest.approx(polished.loss_value, rel=1e-6)
 
 
+def test_the_energy_stage_is_refined_on_the_subsets_samples_after_its_solve_on_the_scouts(monkeypatch):
+    # The stage solves on the scout's 4,096 samples; its result is then refined on the
+    # subset's, which holds 16 times as many (fast preset): a lower loss over energy-conserving
+    # models there, and on every sample.
+    from fitbrdf.fit import solve
+
+    truth = {"lambert.kd": [0.95, 0.855, 0.76], "beckmann.ks": [1.0, 1.0, 1.0], "beckmann.alpha": 0.3,
+             "beckmann.f0": 1.0}
+    samples = synthesize(make_model("beckmann+lambert", truth), (32, 32, 64), noise=0.05, seed=2)
+    refined = fit(samples, "ggx+lambert", preset="fast")
+    monkeypatch.setattr(solve, "ENERGY_REFINE_ITERATIONS", 0)
+    unrefined = fit(samples, "ggx+lambert", preset="fast")
+    taken, why = refined.stages[-1]["refined"]["subset"]
+    assert refined.stages[-1]["stage"] == "energy" and why == "converged" and taken >= 1
+    assert unrefined.stages[-1]["refined"]["subset"][0] == 0
+    for result in (refined, unrefined):
+        assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6 and result.status == "successful"
+    subset = solve._prepare_data(samples, None, None).stratified(solve.PRESETS["fast"][0], 0)
+    every = samples.only_valid()
+    metric = get_metric("log")
+
+    def loss_on(data, model):
+        f = np.asarray(model(data.wi, data.wo))
+        return float(metric_error(metric, f, data.value, data.wi[:, 2], data.weight))
+
+    assert loss_on(subset, refined.model) < loss_on(subset, unrefined.model) * (1.0 - 1e-6)
+    assert loss_on(every, refined.model) == pytest.approx(refined.loss_value, rel=1e-12)
+    assert refined.loss_value < unrefined.loss_value * (1.0 - 1e-6)
+
+
 def test_the_scouts_losses_program_serves_any_number_of_starts_in_its_own_row_count():
     # The energy stage's check (one row per channel on the bound, and the fit's) reuses the
     # scout's compiled losses, whose row count is the candidates': more channels than that

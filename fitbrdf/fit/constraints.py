@@ -12,7 +12,10 @@ channel.  So:
    residuals are the projected model's, so the solve minimises the loss over energy-conserving
    models, with the bound held exactly at every step.  What the projection cannot reach (the
    albedo of a lobe without a scale parameter in which it is affine) gets penalty residuals;
-3. the result is projected again.
+3. the result is refined on the subset's samples (on every sample without a subset stage) by
+   Newton's iterations on the same projected loss (fitbrdf.fit.solve: the scout's samples
+   left the constrained optimum of every sample up to 1.4e-3 of the loss away), and projected
+   again.
 
 Those penalty residuals, on every lobe's albedo, were how the bound was held before: a stiff
 wall, which Levenberg-Marquardt walked along in small steps (10-128, the cap, on the 30

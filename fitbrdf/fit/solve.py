@@ -98,6 +98,22 @@ ENERGY_RESTARTS, INWARD_STEP = 2, 1e-3
 # their final losses moved by -1.9e-6 to +1.2e-5 (the energy solve's start changed), and the
 # warm fits of the batch's 30 energy-stage files took 16.9 s against 25.4 s.
 BOUND_SKIPS_POLISH = 1e-2
+# The energy stage's result is then refined on the subset's samples (or, without a subset
+# stage, on every sample): Newton's iterations on the loss of the projected model, from the
+# curvature the scout's solve ended with, updated by BFGS (`_quasi_newton`, `_projected_pass`),
+# at most ENERGY_REFINE_ITERATIONS, to the polish's tolerance on a subset.  The scout's 4,096
+# samples left the constrained optimum of every sample up to 1.4e-3 of the loss away: on the
+# 30 files of benchmarks/batch_merl.py that run the stage, the refinement lowered the loss
+# on every sample of 22 by 3.5e-6 to 1.4e-3 (cm_toxic_green), in 1-4 iterations of 10-16 ms,
+# and left 8 as they were.  Those 8 break the bound most (a projection by up to 1.55): there
+# the projection's own curvature, which neither the scout's Gauss-Newton curvature nor the
+# subset's holds, is 1e4 times theirs along the step, and every step is refused.  A refused
+# step is tried again up to ENERGY_REFINE_RETRIES times with the curvature measured along it
+# (synthetic-039: 3 iterations, 5e-5 lower).  The steps keep to the directions that move the
+# projected model (`_projected_step`): the projection's Jacobian has rank P minus the channels
+# it acts on, singular values below PROJECTED_RANK_RTOL of the largest counting as zero (they
+# are 1e-16).
+ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, PROJECTED_RANK_RTOL = 16, 2, 1e-8
 # The projected albedo is 1 to rounding; the result's scale parameters are divided by
 # 1 + ROUNDING_MARGIN where it came out over 1.
 ROUNDING_MARGIN = 1e-9
@@ -639,24 +655,54 @@ def _subset_solve(layout: Layout, metric_name: str, compiled: dict, u, curvature
     predicted decrease is at most rtol of r.r (+ atol^2); Levenberg-Marquardt from the lowest
     loss reached where an iteration does not lower it or SUBSET_NEWTON_MAX_ITERATIONS do not
     converge (steps then counts both)."""
-    full_pass, curvature = _compiled_full_pass(layout, metric_name), np.asarray(curvature)
-    at, taken = full_pass(u, problem), 0
-    while taken < SUBSET_NEWTON_MAX_ITERATIONS and np.all(np.isfinite(curvature)):
-        sum_sq, gradient = float(at["loss"]) ** 2, np.asarray(at["gradient"])
-        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient))):
-            break
-        delta = _newton_step(curvature, gradient)
-        if -gradient @ delta <= rtol * sum_sq + atol**2:
-            return u, "successful", taken, float(at["loss"]), "newton", curvature
-        trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
-        trial_at = full_pass(trial, problem)
-        if not float(trial_at["loss"]) ** 2 < sum_sq:
-            break
-        curvature = _bfgs_update(curvature, delta, np.asarray(trial_at["gradient"]) - gradient)
-        u, at, taken = trial, trial_at, taken + 1
+    full_pass = _compiled_full_pass(layout, metric_name)
+    u, at, taken, why, curvature = _quasi_newton(lambda v: full_pass(v, problem), u, curvature, rtol, atol,
+                                                 SUBSET_NEWTON_MAX_ITERATIONS)
+    if why == "converged":
+        return u, "successful", taken, float(at["loss"]), "newton", curvature
     u_new, result, steps, loss_value, curvature = compiled["solve"](u, problem)
     u, status = _finite_or(u_new, u, _status_name(result))
     return u, status, taken + int(steps), float(loss_value), "newton, then lm", np.asarray(curvature)
+
+
+def _quasi_newton(pass_at, u, curvature, rtol: float, atol: float, max_iterations: int, retries: int = 0,
+                  step_of=None):
+    """Newton's iterations from u with the given curvature, updated by BFGS after each, each
+    taken only if it lowers the loss, until the predicted decrease is at most rtol of r.r (+
+    atol^2).  pass_at(u) gives the loss (sqrt(r.r)) and the gradient J^T r; step_of(pass,
+    curvature), if given, the step instead of `_newton_step`.  A step that does not lower the
+    loss is tried again up to `retries` times, with the curvature along it set to what the
+    loss it reached measured (or quartered, where that measures nothing).  Returns (u, the
+    pass there, iterations taken, why they stopped: "converged", "no decrease", "nonfinite" or
+    "max steps", the curvature updated)."""
+    curvature = np.asarray(curvature)
+    at, taken = pass_at(u), 0
+    while taken < max_iterations:
+        sum_sq, gradient = float(at["loss"]) ** 2, np.asarray(at["gradient"])
+        if not (np.isfinite(sum_sq) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(curvature))):
+            return u, at, taken, "nonfinite", curvature
+        delta = _newton_step(curvature, gradient) if step_of is None else step_of(at, curvature)
+        if -gradient @ delta <= rtol * sum_sq + atol**2:
+            return u, at, taken, "converged", curvature
+        for attempt in range(retries + 1):
+            trial = jnp.asarray(np.asarray(u) + delta, u.dtype)
+            trial_at = pass_at(trial)
+            trial_sum_sq = float(trial_at["loss"]) ** 2
+            if trial_sum_sq < sum_sq:
+                break
+            if attempt == retries:
+                return u, at, taken, "no decrease", curvature
+            # r.r / 2's curvature along the refused step, from the loss it reached: set the
+            # curvature to it along the step, and step again.
+            along, modelled = trial_sum_sq - sum_sq - 2.0 * gradient @ delta, delta @ curvature @ delta
+            if np.isfinite(along) and along > modelled:
+                curvature = curvature + (along - modelled) / (delta @ delta) ** 2 * np.outer(delta, delta)
+                delta = _newton_step(curvature, gradient) if step_of is None else step_of(at, curvature)
+            else:
+                delta = delta / 4.0
+        curvature = _bfgs_update(curvature, delta, np.asarray(trial_at["gradient"]) - gradient)
+        u, at, taken = trial, trial_at, taken + 1
+    return u, at, taken, "max steps", curvature
 
 
 def _bfgs_update(curvature: np.ndarray, step: np.ndarray, change: np.ndarray) -> np.ndarray:
@@ -944,10 +990,10 @@ def fit(
         # From the optimum itself: projected, it is the fit scaled onto the bound.
         u_start, steps = u, 0
         for restart in range(ENERGY_RESTARTS + 1):
-            u_new, result, taken, _, _ = compiled["solve"](u_start, problems["scout"])
+            u_new, result, taken, _, energy_curvature = compiled["solve"](u_start, problems["scout"])
             steps += int(taken)
-            u, solve_status = _finite_or(u_new, u_start, _status_name(result))
-            fitted, factor, _ = _feasible(layout.compiled_to_model(u), entries)
+            u_solved, solve_status = _finite_or(u_new, u_start, _status_name(result))
+            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries)
             u = layout.compiled_to_unconstrained(fitted)
             inside = restart < ENERGY_RESTARTS and _lower_inside(layout, fitted, entries, np.asarray(factor) > 1.0,
                                                                   scout_losses, problems["scout"])
@@ -955,6 +1001,16 @@ def fit(
                 break
             u_start = layout.compiled_to_unconstrained(
                 constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
+        refined = {}  # from Levenberg-Marquardt's curvature: the other solvers end without one
+        for name in [name for name in ("subset", "polish") if name in problems and solver == "lm"][:1]:
+            u_solved, _, taken, why, _ = _quasi_newton(
+                functools.partial(_projected_pass, layout, metric.name, entries, problem=problems[name]), u_solved,
+                energy_curvature, max(rtol, polish_rtol) if name == "subset" else rtol, atol,
+                ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, _projected_step)
+            refined[name] = (int(taken), why)
+        if refined:
+            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries)
+            u = layout.compiled_to_unconstrained(fitted)
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         if rho.max() > 1.0:  # by rounding, a few ulp
             fitted = constraints.scale_down(fitted, entries, np.where(rho > 1.0, 1.0 + ROUNDING_MARGIN, 1.0))
@@ -965,7 +1021,7 @@ def fit(
         # energy stage's solve did, whose own status says how close to the constrained optimum it came.
         stages.append({"stage": "energy", "samples": stage_data[0][1].n, "iterations": int(steps),
                        "status": "nonfinite" if solve_status == "nonfinite" else status,
-                       "solve_status": solve_status, "loss_value": None,
+                       "solve_status": solve_status, "loss_value": None, "refined": refined,
                        "time_s": time.perf_counter() - t_energy})
         energy_record.update(max_albedo=rho.tolist(), theta_deg=np.degrees(theta_at).tolist(), constrained=True,
                              unconstrained_max_albedo=energy_record["max_albedo"])
@@ -1013,6 +1069,47 @@ def fit(
         options={"weights": weights is not None, "cut_angle": cut_angle, "max_steps": max_steps,
                  "rtol": rtol, "atol": atol, "seed": seed, "energy": energy},
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_projection(layout: Layout, entries: tuple):
+    """u -> the unconstrained vector of the model projected onto the energy bound
+    (constraints.feasible), its penalty residuals, and both their Jacobians in u."""
+    def projected(u):
+        model, _, excess = constraints.feasible(layout.to_model(u), entries)
+        return layout.to_unconstrained(model), excess
+
+    @program(("projection", layout, entries))
+    def projection(u):
+        jacobians, values = jax.jacfwd(lambda w: (projected(w),) * 2, has_aux=True)(u)
+        return {"at": values[0], "excess": values[1], "at_jacobian": jacobians[0], "excess_jacobian": jacobians[1]}
+
+    return projection
+
+
+def _projected_pass(layout: Layout, metric_name: str, entries: tuple, u, problem) -> dict:
+    """The loss and gradient J^T r at u of the model projected onto the energy bound: the
+    minimised metric's residuals on the problem's samples (one gradient pass at the projected
+    point) and the penalty residuals, chained through the projection's Jacobian."""
+    projection = _compiled_projection(layout, entries)(u)
+    sums = _full_pass_at(_compiled_full_pass(layout, metric_name), projection["at"], problem)
+    excess = np.asarray(projection["excess"])
+    gradient = (np.asarray(projection["at_jacobian"]).T @ np.asarray(sums["gradient"])
+                + np.asarray(projection["excess_jacobian"]).T @ excess)
+    return {"loss": np.sqrt(float(sums["sum_sq"]) + float(excess @ excess)), "gradient": gradient,
+            "jacobian": np.concatenate([np.asarray(projection["at_jacobian"]),
+                                        np.asarray(projection["excess_jacobian"])])}
+
+
+def _projected_step(at: dict, curvature: np.ndarray) -> np.ndarray:
+    """The Newton step of a projected loss within the directions that move the projected
+    model: along a channel whose projection acts, scaling its scale parameters together
+    changes nothing (the projection takes it back), so the curvature has an eigenvalue of
+    about 0 there, and a step along it, off by the curvature's sampling error, ran thousands
+    of times too far (the loss rose 3- to 11-fold on paper_white and satin_rosaline)."""
+    _, singular, rows = np.linalg.svd(at["jacobian"], full_matrices=False)
+    basis = rows[singular > PROJECTED_RANK_RTOL * singular.max(initial=0.0)].T
+    return basis @ _newton_step(basis.T @ curvature @ basis, basis.T @ np.asarray(at["gradient"]))
 
 
 _max_albedo = Program(constraints.max_albedo, "max albedo")
