@@ -987,6 +987,9 @@ def fit(
         entries = tuple(init._scale_entries(fitted, problems["scout"].geometry))
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
                              max(atol, EARLY_ATOL), energy=entries)
+        refine_on = [name for name in ("subset", "polish") if name in problems and solver == "lm"][:1]
+        if refine_on:  # compiled beside the solve's first call (its compile: 7 s of a cold start)
+            _AHEAD.submit(_on_device, device, _compiled_projection(layout, entries).compile_ahead, u)
         # From the optimum itself: projected, it is the fit scaled onto the bound.
         u_start, steps = u, 0
         for restart in range(ENERGY_RESTARTS + 1):
@@ -1002,7 +1005,7 @@ def fit(
             u_start = layout.compiled_to_unconstrained(
                 constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
         refined = {}  # from Levenberg-Marquardt's curvature: the other solvers end without one
-        for name in [name for name in ("subset", "polish") if name in problems and solver == "lm"][:1]:
+        for name in refine_on:
             u_solved, _, taken, why, _ = _quasi_newton(
                 functools.partial(_projected_pass, layout, metric.name, entries, problem=problems[name]), u_solved,
                 energy_curvature, max(rtol, polish_rtol) if name == "subset" else rtol, atol,
