@@ -13,9 +13,9 @@ loss (the metric minimised), loss_value, status, converged, iterations, time_s, 
 preset, solver, stages (per stage: stage, samples, iterations, status, loss_value on its samples
 (None for a polish skipped before the energy stage), time_s; the scout stage also starts,
 start_losses, best_start; the energy stage also solve_status and refined: the stage whose
-samples its result was refined on -> [iterations, why they stopped]), start, source, channels, timings, uncertainty
-(standard_errors, names, correlation, on_bound, method), lobes (per lobe: label, share,
-loss_without, note), features (what the start was read from), albedo (max_albedo and
+samples its result was refined on -> [iterations, why they stopped]), start, source,
+channels, timings, uncertainty (standard_errors, names, correlation, on_bound, method), lobes
+(per lobe: label, share, loss_without, note), features (what the start was read from), albedo (max_albedo and
 theta_deg per channel: the largest directional albedo and its polar angle; constrained: whether
 the energy constraint had to act), options"""
 

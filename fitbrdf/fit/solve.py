@@ -987,7 +987,8 @@ def fit(
         entries = tuple(init._scale_entries(fitted, problems["scout"].geometry))
         compiled = _compiled(layout, metric.name, solver, ENERGY_MAX_STEPS, max(rtol, EARLY_RTOL),
                              max(atol, EARLY_ATOL), energy=entries)
-        refine_on = [name for name in ("subset", "polish") if name in problems and solver == "lm"][:1]
+        # Refined from Levenberg-Marquardt's curvature: the other solvers end without one.
+        refine_on = next((name for name in ("subset", "polish") if name in problems), None) if solver == "lm" else None
         if refine_on:  # compiled beside the solve's first call (its compile: 7 s of a cold start)
             _AHEAD.submit(_on_device, device, _compiled_projection(layout, entries).compile_ahead, u)
         # From the optimum itself: projected, it is the fit scaled onto the bound.
@@ -1004,14 +1005,13 @@ def fit(
                 break
             u_start = layout.compiled_to_unconstrained(
                 constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
-        refined = {}  # from Levenberg-Marquardt's curvature: the other solvers end without one
-        for name in refine_on:
+        refined = {}
+        if refine_on:
             u_solved, _, taken, why, _ = _quasi_newton(
-                functools.partial(_projected_pass, layout, metric.name, entries, problem=problems[name]), u_solved,
-                energy_curvature, max(rtol, polish_rtol) if name == "subset" else rtol, atol,
+                functools.partial(_projected_pass, layout, metric.name, entries, problem=problems[refine_on]),
+                u_solved, energy_curvature, max(rtol, polish_rtol) if refine_on == "subset" else rtol, atol,
                 ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, _projected_step)
-            refined[name] = (int(taken), why)
-        if refined:
+            refined[refine_on] = (int(taken), why)
             fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries)
             u = layout.compiled_to_unconstrained(fitted)
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
@@ -1096,12 +1096,11 @@ def _projected_pass(layout: Layout, metric_name: str, entries: tuple, u, problem
     point) and the penalty residuals, chained through the projection's Jacobian."""
     projection = _compiled_projection(layout, entries)(u)
     sums = _full_pass_at(_compiled_full_pass(layout, metric_name), projection["at"], problem)
-    excess = np.asarray(projection["excess"])
-    gradient = (np.asarray(projection["at_jacobian"]).T @ np.asarray(sums["gradient"])
-                + np.asarray(projection["excess_jacobian"]).T @ excess)
-    return {"loss": np.sqrt(float(sums["sum_sq"]) + float(excess @ excess)), "gradient": gradient,
-            "jacobian": np.concatenate([np.asarray(projection["at_jacobian"]),
-                                        np.asarray(projection["excess_jacobian"])])}
+    excess, at_jacobian, excess_jacobian = (np.asarray(projection[key])
+                                            for key in ("excess", "at_jacobian", "excess_jacobian"))
+    return {"loss": np.sqrt(float(sums["sum_sq"]) + float(excess @ excess)),
+            "gradient": at_jacobian.T @ np.asarray(sums["gradient"]) + excess_jacobian.T @ excess,
+            "jacobian": np.concatenate([at_jacobian, excess_jacobian])}
 
 
 def _projected_step(at: dict, curvature: np.ndarray) -> np.ndarray:
