@@ -1,6 +1,7 @@
 """Fitting on synthetic ground truth: metrics against closed forms, transforms, recovery."""
 import json
 import os
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -639,8 +640,8 @@ def test_the_polish_on_chunks_of_the_subsets_size_agrees_with_one_problem(monkey
     built = []
     problem = solve._problem
 
-    def recorded(stage, dtype, metric_name, chunk=None):
-        built.append((chunk, problem(stage, dtype, metric_name, chunk)))
+    def recorded(stage, dtype, metric_name, chunk=None, kept_geometry=None):
+        built.append((chunk, problem(stage, dtype, metric_name, chunk, kept_geometry)))
         return built[-1][1]
 
     monkeypatch.setattr(solve, "_problem", recorded)
@@ -685,17 +686,31 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     samples = synthesize(material_model(entry), (32, 32, 64), noise=0.02, seed=4)
     shared = dataclasses.replace(samples, wi=freeze(samples.wi.copy()), wo=freeze(samples.wo.copy()))
     first = fit(shared, entry["model"], "log", energy=False)
-    kept = solve._KeptGeometry._kept
-    assert kept is not None and kept[0]() is shared.wi and kept[4].size == shared.n_valid
+    keeper = solve._KeptGeometry.of_this_thread()
+    kept = keeper.entry
+    assert kept is not None and kept[0]() is shared.wi and kept[5].size == shared.n_valid
     again = fit(shared, entry["model"], "log", energy=False)
-    assert again.loss_value == first.loss_value and solve._KeptGeometry._kept is kept
+    assert again.loss_value == first.loss_value and keeper.entry is kept
+    # Another thread keeps its own: two batch workers computing on the same JAX arrays at once
+    # crashed jaxlib (benchmarks/checks/test_batch_threads.py).
+    elsewhere = {}
+
+    def fit_in_a_thread():
+        elsewhere["result"] = fit(shared, entry["model"], "log", energy=False)
+        elsewhere["entry"] = solve._KeptGeometry.of_this_thread().entry
+
+    worker = threading.Thread(target=fit_in_a_thread)
+    worker.start()
+    worker.join()
+    assert elsewhere["result"].loss_value == first.loss_value
+    assert elsewhere["entry"] is not None and elsewhere["entry"][6] is not kept[6] and keeper.entry is kept
 
     valid, value = shared.valid.copy(), shared.value.copy()
     missing = np.random.default_rng(5).choice(np.flatnonzero(valid), 40, replace=False)
     valid[missing], value[missing] = False, np.nan
     holes = dataclasses.replace(shared, value=value, valid=valid)
     with_holes = fit(holes, entry["model"], "log", energy=False)
-    assert solve._KeptGeometry._kept is kept  # reused, not replaced
+    assert keeper.entry is kept  # reused, not replaced
     fresh = fit(dataclasses.replace(holes, wi=holes.wi.copy(), wo=holes.wo.copy()), entry["model"], "log",
                 energy=False)
     assert with_holes.converged and fresh.converged and with_holes.n_samples == fresh.n_samples

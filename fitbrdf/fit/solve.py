@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
+import threading
 import time
 import weakref
 
@@ -230,45 +231,65 @@ class _KeptGeometry:
     problem, for every file of a batch and every fit of a notebook.  A problem on rows that
     the kept ones include, but for at most 1/16 of them (a file with a few bins marked
     missing), reuses the geometry and gives the other rows zero weight and value.
+
+    Each thread that fits keeps its own (`of_this_thread`): with one kept for the process, a
+    batch's two workers computed on the same JAX arrays at once, and jaxlib 0.10.2 freed
+    objects still in use.  The batch of tests/test_batch.py's files, repeated in one process
+    (benchmarks/checks/test_batch_threads.py), crashed within 30 batches in each of six runs
+    (a segmentation fault, or an argument that had turned into another object); with one
+    worker, or copies of the shared geometry for each fit, not in 60-120; with a geometry per
+    thread, not in 300.
     """
 
     MAX_UNUSED = 1.0 / 16.0
-    # (weak references to wi and wo, dtype, chunk, rows (sorted), geometry of the padded rows:
-    # a tuple of the chunks' where the problem is split, `_problem`)
-    _kept = None
+    _threads = threading.local()
+
+    def __init__(self):
+        # (weak references to wi and wo, dtype, chunk, device, rows (sorted), geometry of the
+        # padded rows: a tuple of the chunks' where the problem is split, `_problem`)
+        self.entry = None
 
     @classmethod
-    def find(cls, samples: Samples, rows: np.ndarray, dtype, chunk):
+    def of_this_thread(cls) -> _KeptGeometry:
+        kept = getattr(cls._threads, "kept", None)
+        if kept is None:
+            kept = cls._threads.kept = cls()
+        return kept
+
+    def find(self, samples: Samples, rows: np.ndarray, dtype, chunk, device):
         """(rows kept, geometry, positions of `rows` in the rows kept or None where they are
         all of them), or None."""
-        kept = cls._kept
-        if kept is None:
+        if self.entry is None:
             return None
-        wi_ref, wo_ref, kept_dtype, kept_chunk, kept_rows, geometry = kept
-        if wi_ref() is not samples.wi or wo_ref() is not samples.wo or (kept_dtype, kept_chunk) != (dtype, chunk):
+        wi_ref, wo_ref, kept_dtype, kept_chunk, kept_device, kept_rows, geometry = self.entry
+        if (wi_ref() is not samples.wi or wo_ref() is not samples.wo
+                or (kept_dtype, kept_chunk, kept_device) != (dtype, chunk, device)):
             return None
         if rows.size == kept_rows.size:
             return (kept_rows, geometry, None) if np.array_equal(rows, kept_rows) else None
-        if not kept_rows.size * (1.0 - cls.MAX_UNUSED) <= rows.size < kept_rows.size:
+        if not kept_rows.size * (1.0 - self.MAX_UNUSED) <= rows.size < kept_rows.size:
             return None
         where = np.minimum(np.searchsorted(kept_rows, rows), kept_rows.size - 1)
         return (kept_rows, geometry, where) if np.array_equal(kept_rows[where], rows) else None
 
-    @classmethod
-    def keep(cls, samples: Samples, rows: np.ndarray, dtype, chunk, geometry) -> None:
+    def keep(self, samples: Samples, rows: np.ndarray, dtype, chunk, device, geometry) -> None:
         if is_frozen(samples.wi) and is_frozen(samples.wo) and np.all(rows[1:] > rows[:-1]):
-            cls._kept = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, rows, geometry)
+            self.entry = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, device, rows, geometry)
 
 
-def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | None = None):
+def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | None = None,
+             kept_geometry: _KeptGeometry | None = None):
     """The stage's _Problem, or with `chunk`, a tuple of _Problems of `chunk` samples each
     (`_over_chunks`), whose passes are the programs compiled for a subset of that size: split
     so, a MERL file's problem on every sample compiled no programs of its own, where its
-    gradient pass and its geometry took 3 s of compiles (2-core CPU)."""
+    gradient pass and its geometry took 3 s of compiles (2-core CPU).  kept_geometry: the
+    fitting thread's (`_KeptGeometry`), for a problem on a _Selection of the samples."""
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
     # The residual scale's sum of the weights is taken over every sample, not per chunk.
     total_weight = np.asarray(np.sum(samples.weight[rows]), dtype)
-    kept = _KeptGeometry.find(samples, rows, dtype, chunk) if isinstance(stage, _Selection) else None
+    device = jax.config.jax_default_device
+    keeps = kept_geometry is not None and isinstance(stage, _Selection)
+    kept = kept_geometry.find(samples, rows, dtype, chunk, device) if keeps else None
     if kept is not None:
         kept_rows, geometry, where = kept
         padded = _padded(kept_rows, chunk)
@@ -299,8 +320,8 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | 
                                              total_weight, metric_name)
         # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
         problems.append(_Problem(geometry._replace(wi=piece_wi, wo=piece_wo), piece_value, prepared, scale))
-    if isinstance(stage, _Selection):
-        _KeptGeometry.keep(samples, rows, dtype, chunk,
+    if keeps:
+        kept_geometry.keep(samples, rows, dtype, chunk, device,
                            tuple(p.geometry for p in problems) if chunk else problems[0].geometry)
     return tuple(problems) if chunk else problems[0]
 
@@ -904,7 +925,9 @@ def fit(
     # The polish after a subset stage runs its passes on chunks of the subset's padded size.
     chunk = _bucket(stage_data[1][1].n) if names[1:] == ["subset", "polish"] else 0
     chunks = {"polish": chunk} if chunk >= CHUNK_MIN and data.n >= CHUNKS_MIN * chunk else {}
-    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name, chunks.get(name))
+    kept_geometry = _KeptGeometry.of_this_thread()
+    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name, chunks.get(name),
+                                  kept_geometry)
              for name, stage in (stage_data[1:] if ahead else stage_data[1:][-1:])}
     if ahead:
         _COMPILED_AHEAD.add(kind)
