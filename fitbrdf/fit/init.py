@@ -57,6 +57,9 @@ MAX_WIDTHS = len(WIDTH_FACTORS) + len(ROUGHNESS_GRID)
 # Candidate count kept fixed (padded by repetition) so that the batched loss compiles once.
 N_CANDIDATES = 12
 _AFFINE_RTOL = 1e-6
+# A scale solve's design whose QR has a diagonal entry below this of its largest is rank
+# deficient there (`_solve_scales`).
+_RANK_RTOL = 1e-10
 INTERIOR_MARGIN = 1e-3
 
 
@@ -277,16 +280,27 @@ def _solve_scales(layout: Layout, estimates: np.ndarray, entries, geometry, y, s
     base, columns = at[0], at[1:] - at[0]
     lower = np.array([e.lower for e in entries], dtype=float)
     upper = np.array([np.inf if e.upper is None else e.upper for e in entries], dtype=float)
+    # Every (estimate, channel) problem at once without the bounds (QR, batched), and the
+    # bounded solve only for those whose solution leaves them or whose design is rank
+    # deficient: inside the bounds the unconstrained minimum is the bounded one.  The 21
+    # bounded solves of a Lambert+GGX fit took 35 ms of it one by one.
+    designs = np.einsum("kwsc,sc->wcsk", columns, sqrt_weight)
+    targets = np.einsum("wsc,sc->wcs", y[None] - base, sqrt_weight)
+    q, r = np.linalg.qr(designs)
+    diagonal = np.abs(np.diagonal(r, axis1=-2, axis2=-1))
+    solvable = diagonal.min(axis=-1) > _RANK_RTOL * np.maximum(diagonal.max(axis=-1), np.finfo(float).tiny)
+    right = np.einsum("wcsk,wcs->wck", q, targets)
+    r_safe = np.where(solvable[..., None, None], r, np.eye(len(entries)))
+    scales = np.linalg.solve(r_safe, right[..., None])[..., 0]  # (W, C, K)
+    inside = solvable & np.all((scales >= lower) & (scales <= upper), axis=-1)
+    for w, c in zip(*np.nonzero(~inside)):
+        design = designs[w, c]
+        scales[w, c] = (scipy.optimize.lsq_linear(design, targets[w, c], bounds=(lower, upper), method="bvls").x
+                        if np.any(design) else 0.0)
     solved = estimates.copy()
     for w in range(len(estimates)):
-        scales = np.zeros((len(entries), y.shape[1]))
-        for c in range(y.shape[1]):
-            design = columns[:, w, :, c].T * sqrt_weight[:, c:c + 1]
-            if np.any(design):
-                rhs = (y[:, c] - base[w, :, c]) * sqrt_weight[:, c]
-                scales[:, c] = scipy.optimize.lsq_linear(design, rhs, bounds=(lower, upper), method="bvls").x
         for k, entry in enumerate(entries):
-            solved[w] = _with_value(solved[w], entry, _interior(scales[k], (entry.lower, entry.upper)))
+            solved[w] = _with_value(solved[w], entry, _interior(scales[w, :, k], (entry.lower, entry.upper)))
     return solved
 
 
