@@ -1,4 +1,5 @@
 """Fitting on synthetic ground truth: metrics against closed forms, transforms, recovery."""
+import dataclasses
 import json
 import os
 import threading
@@ -173,8 +174,6 @@ def test_subset_preset_matches_the_exact_fit_loss_and_standard_errors():
 def test_the_start_estimates_are_evaluated_in_one_shape_whatever_the_count_of_widths(monkeypatch):
     """Widths that clip or coincide are dropped from the candidates (fitbrdf.fit.init); the
     scale solve evaluates a fixed count of estimates, so that it compiles one program."""
-    import dataclasses
-
     from fitbrdf.fit import init, solve
 
     entry = MATERIALS["plastic"]
@@ -383,6 +382,11 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     rho = result.albedo["max_albedo"]
     assert min(result.albedo["unconstrained_max_albedo"][:2]) > 1.05
     assert rho[1] == pytest.approx(1.0, abs=2e-6) and rho[0] < 0.99, rho
+    # Data that differ by rounding reach the same optimum: restarted from the projected model,
+    # green sat on the projection's kink, every step was refused, and red stayed one inward step
+    # inside (0.999, the loss 1% higher) for most such data.
+    nudged = dataclasses.replace(samples, value=samples.value * (1.0 + 1e-13))
+    assert fit(nudged, "ggx+lambert", preset="exact").loss_value == pytest.approx(result.loss_value, rel=1e-6)
     # A local minimum over energy-conserving models: no nearby one projected onto the bound fits
     # better (the solve's samples are these: fewer than the scout's).
     from fitbrdf.fit.constraints import max_albedo, scale_down
@@ -628,8 +632,6 @@ def test_the_polish_on_chunks_of_the_subsets_size_agrees_with_one_problem(monkey
     """Split into chunks of the subset's size (solve._problem, as a MERL file's polish is),
     every sample's problem gives the fit of one problem to rounding; also on read-only
     directions, whose chunks' geometry is kept for the next fit, and with bins missing there."""
-    import dataclasses
-
     from fitbrdf.fit import solve
     from fitbrdf.io.samples import freeze
 
@@ -676,8 +678,6 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     # kept for the next fit (fitbrdf.fit.solve._KeptGeometry), also for a file with a few bins
     # marked missing (their rows get zero weight, whatever value they hold), and the fits agree
     # with fits whose directions are fresh, writeable arrays.
-    import dataclasses
-
     from fitbrdf.fit import solve
     from fitbrdf.io.samples import freeze
 

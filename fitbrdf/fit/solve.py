@@ -1026,8 +1026,14 @@ def fit(
                                                                   scout_losses, problems["scout"])
             if not np.any(inside):
                 break
-            u_start = layout.compiled_to_unconstrained(
-                constraints.scale_down(fitted, entries, np.where(inside, 1.0 + INWARD_STEP, 1.0)))
+            # Again from the solve's own model, those channels moved inside; the others start
+            # where it left them, beyond the bound, where the projection is smooth.  From the
+            # projected model they sat on its kink (max(1, ...): its derivative there halves
+            # both sides'), and on synthetic-039's truth (16 x 8 x 8 samples) every step from it
+            # was refused, till the damping shrank the predicted decrease below the tolerance:
+            # 1% above the constrained optimum, which a change of the start by 1e-15 had reached.
+            u_start = layout.compiled_to_unconstrained(constraints.scale_down(
+                layout.compiled_to_model(u_solved), entries, np.where(inside, np.asarray(factor) * (1.0 + INWARD_STEP), 1.0)))
         refined = {}
         if refine_on:
             u_solved, _, taken, why, _ = _quasi_newton(
