@@ -1032,8 +1032,9 @@ def fit(
             # both sides'), and on synthetic-039's truth (16 x 8 x 8 samples) every step from it
             # was refused, till the damping shrank the predicted decrease below the tolerance:
             # 1% above the constrained optimum, which a change of the start by 1e-15 had reached.
-            u_start = layout.compiled_to_unconstrained(constraints.scale_down(
-                layout.compiled_to_model(u_solved), entries, np.where(inside, np.asarray(factor) * (1.0 + INWARD_STEP), 1.0)))
+            inward = np.where(inside, np.asarray(factor) * (1.0 + INWARD_STEP), 1.0)
+            u_start = layout.compiled_to_unconstrained(
+                constraints.scale_down(layout.compiled_to_model(u_solved), entries, inward))
         refined = {}
         if refine_on:
             u_solved, _, taken, why, _ = _quasi_newton(
