@@ -414,6 +414,46 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     assert stuck.loss_value > 1.005 * result.loss_value
 
 
+def test_the_energy_stages_refinement_reaches_the_constrained_optimum_an_independent_minimiser_finds(monkeypatch):
+    # The truth of benchmarks/batch_merl.py's synthetic-029 (to 4 digits): its fit breaks the
+    # bound far, and along the refinement's steps the projection's own curvature is far above
+    # the solve's.  A refused step is retried with the curvature measured along it: with two
+    # retries every step was refused here, 7.8e-5 above the fit with eight, which BFGS's line
+    # searches then lowered by 3e-9.
+    import scipy.optimize
+
+    from fitbrdf.fit import constraints, solve
+    from fitbrdf.geometry import local_geometry
+
+    truth = {"lambert.kd": [0.523, 0.5379, 0.1137], "ggx.ks": [0.2214, 0.7206, 0.3717], "ggx.alpha": 0.1228,
+             "ggx.f0": 0.9459}
+    samples = synthesize(make_model("ggx+lambert", truth), (16, 16, 32))
+    result = fit(samples, "ggx+lambert")
+    assert result.stages[-1]["stage"] == "energy" and max(result.albedo["unconstrained_max_albedo"]) > 1.2
+    assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6 and result.status == "successful"
+    # scipy's BFGS on the loss of the projected model, from the fit's result.
+    layout = Layout.of(result.model)
+    geometry = local_geometry(jnp.asarray(samples.wi), jnp.asarray(samples.wo))
+    metric = get_metric("log")
+
+    @jax.jit
+    def loss_and_gradient(u):
+        def loss(u):
+            model, _, _ = constraints.feasible(layout.to_model(u), ((0, "ks"), (1, "kd")))
+            f = model.eval(geometry)
+            return metric_error(metric, f, jnp.asarray(samples.value), geometry.cos_i, jnp.asarray(samples.weight))
+
+        return jax.value_and_grad(loss)(u)
+
+    u = np.asarray(layout.to_unconstrained(result.model))
+    assert float(loss_and_gradient(jnp.asarray(u))[0]) == pytest.approx(result.loss_value, rel=1e-9)
+    lowest = scipy.optimize.minimize(lambda v: tuple(np.asarray(a, float) for a in loss_and_gradient(jnp.asarray(v))),
+                                     u, jac=True, method="BFGS", options={"gtol": 1e-14, "maxiter": 200}).fun
+    assert lowest >= result.loss_value * (1.0 - 1e-5), (lowest, result.loss_value)
+    monkeypatch.setattr(solve, "ENERGY_REFINE_RETRIES", 2)
+    assert fit(samples, "ggx+lambert").loss_value > result.loss_value * (1.0 + 3e-5)
+
+
 def test_a_fit_whose_subset_optimum_breaks_the_bound_skips_the_polish_the_energy_stage_would_undo(monkeypatch):
     # The energy stage solves again on the scout's samples from the fit's optimum: polished
     # or not, it ends at the same constrained optimum, to its tolerance.

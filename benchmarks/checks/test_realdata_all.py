@@ -1,11 +1,12 @@
 """Real measurements: every material of tests/test_realdata.py converges (the suite runs one),
-the subsampling presets reach the exact preset's loss (three fits of 137,100 samples), and the
-default preset reaches it on two full MERL grids whose optimum lies on a bound; about three
-minutes on a 2-core CPU."""
+the subsampling presets reach the exact preset's loss (three fits of 137,100 samples), the
+default preset reaches it on two full MERL grids whose optimum lies on a bound, and on every
+real material a model fits at least as well as one it contains; about five minutes on a
+2-core CPU."""
 import numpy as np
 import pytest
 
-from test_realdata import CASES, REALDATA, check_converges, nbrdf, real_fit
+from test_realdata import CASES, REALDATA, check_converges, nbrdf, real_fit, real_samples
 
 from fitbrdf import Samples, fit, half_diff_grid
 
@@ -54,3 +55,21 @@ def test_the_default_preset_reaches_the_exact_loss_where_the_full_grids_optimum_
     assert exact.converged and default.converged, default.stages
     assert abs(exact.params()["ggx.f0"] - 1.0) < 1e-6
     assert default.loss_value <= exact.loss_value * (1.0 + 5e-8), (default.loss_value, exact.loss_value)
+
+
+MATERIALS = sorted(str(path.relative_to(REALDATA))[:-3] for path in REALDATA.glob("*/*.h5"))
+
+
+@pytest.mark.parametrize("name", MATERIALS)
+def test_a_model_that_contains_another_fits_every_real_material_at_least_as_well(name):
+    # lambert is ggx+lambert with ks = 0, and ggx+lambert is 2ggx+lambert with one ks = 0: at
+    # their optima (energy conserving, each), the larger model's loss is at most the smaller's,
+    # to the fits' tolerance.  Measured on this grid with two retries of a refused step in the
+    # energy stage's refinement: 2ggx+lambert ended 1.2e-3 above ggx+lambert on spectralon.
+    samples = real_samples(name)
+    results = [fit(samples, model, "log") for model in ("lambert", "ggx+lambert", "2ggx+lambert")]
+    for result in results:
+        assert result.converged, result.stages
+        assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6, result.albedo
+    losses = [result.loss_value for result in results]
+    assert losses[1] <= losses[0] * (1.0 + 1e-7) and losses[2] <= losses[1] * (1.0 + 1e-7), losses

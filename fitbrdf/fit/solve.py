@@ -110,11 +110,14 @@ BOUND_SKIPS_POLISH = 1e-2
 # the projection's own curvature, which neither the scout's Gauss-Newton curvature nor the
 # subset's holds, is 1e4 times theirs along the step, and every step is refused.  A refused
 # step is tried again up to ENERGY_REFINE_RETRIES times with the curvature measured along it
-# (synthetic-039: 3 iterations, 5e-5 lower).  The steps keep to the directions that move the
+# (synthetic-039: 3 iterations, 5e-5 lower).  Two retries left 6 of those 8 files 4e-7 to
+# 9.1e-5 higher than eight do (the other 24 bit for bit equal; the 30 warm fits 11.3 against
+# 10.1 s), and 2ggx+lambert on spectralon's 45 x 45 x 90 grid 1.2e-3 above ggx+lambert, a model
+# it contains, where with eight it ends below it.  The steps keep to the directions that move the
 # projected model (`_projected_step`): the projection's Jacobian has rank P minus the channels
 # it acts on, singular values below PROJECTED_RANK_RTOL of the largest counting as zero (they
 # are 1e-16).
-ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, PROJECTED_RANK_RTOL = 16, 2, 1e-8
+ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, PROJECTED_RANK_RTOL = 16, 8, 1e-8
 # The projected albedo is 1 to rounding; the result's scale parameters are divided by
 # 1 + ROUNDING_MARGIN where it came out over 1.
 ROUNDING_MARGIN = 1e-9
