@@ -728,7 +728,7 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     first = fit(shared, entry["model"], "log", energy=False)
     keeper = solve._KeptGeometry.of_this_thread()
     kept = keeper.entry
-    assert kept is not None and kept[0]() is shared.wi and kept[5].size == shared.n_valid
+    assert kept is not None and kept.wi() is shared.wi and kept.rows.size == shared.n_valid
     again = fit(shared, entry["model"], "log", energy=False)
     assert again.loss_value == first.loss_value and keeper.entry is kept
     # Another thread keeps its own: two batch workers computing on the same JAX arrays at once
@@ -743,7 +743,8 @@ def test_read_only_directions_keep_their_geometry_for_the_next_fit():
     worker.start()
     worker.join()
     assert elsewhere["result"].loss_value == first.loss_value
-    assert elsewhere["entry"] is not None and elsewhere["entry"][6] is not kept[6] and keeper.entry is kept
+    assert elsewhere["entry"] is not None and elsewhere["entry"].geometry is not kept.geometry
+    assert keeper.entry is kept
 
     valid, value = shared.valid.copy(), shared.value.copy()
     missing = np.random.default_rng(5).choice(np.flatnonzero(valid), 40, replace=False)

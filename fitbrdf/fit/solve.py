@@ -17,6 +17,7 @@ import functools
 import threading
 import time
 import weakref
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -225,6 +226,19 @@ _AHEAD = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="fitbrdf-co
 _COMPILED_AHEAD: set = set()  # the kinds of fit (fit) whose programs were compiled ahead
 
 
+class _Kept(NamedTuple):
+    """What `_KeptGeometry` holds: the rows of a problem and their geometry (a tuple of the
+    chunks' where the problem is split, `_problem`), and what they were built from."""
+
+    wi: weakref.ref
+    wo: weakref.ref
+    dtype: object
+    chunk: int | None
+    device: object
+    rows: np.ndarray  # sorted
+    geometry: object
+
+
 class _KeptGeometry:
     """The geometry of the last problem built on read-only directions, for the next one.
 
@@ -248,9 +262,7 @@ class _KeptGeometry:
     _threads = threading.local()
 
     def __init__(self):
-        # (weak references to wi and wo, dtype, chunk, device, rows (sorted), geometry of the
-        # padded rows: a tuple of the chunks' where the problem is split, `_problem`)
-        self.entry = None
+        self.entry: _Kept | None = None
 
     @classmethod
     def of_this_thread(cls) -> _KeptGeometry:
@@ -262,12 +274,11 @@ class _KeptGeometry:
     def find(self, samples: Samples, rows: np.ndarray, dtype, chunk, device):
         """(rows kept, geometry, positions of `rows` in the rows kept or None where they are
         all of them), or None."""
-        if self.entry is None:
+        kept = self.entry
+        if (kept is None or kept.wi() is not samples.wi or kept.wo() is not samples.wo
+                or (kept.dtype, kept.chunk, kept.device) != (dtype, chunk, device)):
             return None
-        wi_ref, wo_ref, kept_dtype, kept_chunk, kept_device, kept_rows, geometry = self.entry
-        if (wi_ref() is not samples.wi or wo_ref() is not samples.wo
-                or (kept_dtype, kept_chunk, kept_device) != (dtype, chunk, device)):
-            return None
+        kept_rows, geometry = kept.rows, kept.geometry
         if rows.size == kept_rows.size:
             return (kept_rows, geometry, None) if np.array_equal(rows, kept_rows) else None
         if not kept_rows.size * (1.0 - self.MAX_UNUSED) <= rows.size < kept_rows.size:
@@ -277,7 +288,7 @@ class _KeptGeometry:
 
     def keep(self, samples: Samples, rows: np.ndarray, dtype, chunk, device, geometry) -> None:
         if is_frozen(samples.wi) and is_frozen(samples.wo) and np.all(rows[1:] > rows[:-1]):
-            self.entry = (weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, device, rows, geometry)
+            self.entry = _Kept(weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, device, rows, geometry)
 
 
 def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | None = None,
