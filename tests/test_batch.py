@@ -12,10 +12,14 @@ import socket
 import subprocess
 import sys
 
+import jax
 import pytest
 
 from fitbrdf.cli import main
+from fitbrdf.errors import FitbrdfError
+from fitbrdf.fit import fit
 from fitbrdf.fit.batch import cpu_devices_flag, fit_files
+from fitbrdf.io import read_samples
 from fitbrdf.tables import failure_row, result_row
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,10 +37,19 @@ from fitbrdf.cache import enable_compilation_cache
 enable_compilation_cache()
 if len(sys.argv) > 2:
     jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
+from fitbrdf.fit import solve
 from fitbrdf.fit.batch import fit_files
+# Where each problem's arrays went: the devices of its leaves, and whether all are committed.
+placed, build = [], solve._problem
+def recorded(*args, **kwargs):
+    problem = build(*args, **kwargs)
+    leaves = [leaf for leaf in jax.tree_util.tree_leaves(problem) if isinstance(leaf, jax.Array)]
+    placed.append([sorted({str(d) for leaf in leaves for d in leaf.devices()}), all(leaf.committed for leaf in leaves)])
+    return problem
+solve._problem = recorded
 paths = json.loads(sys.argv[1])
 outcomes = fit_files(paths, "ggx+lambert")
-print(json.dumps({"devices": [str(d) for d in jax.local_devices()],
+print(json.dumps({"devices": [str(d) for d in jax.local_devices()], "placed": placed,
                   "outcomes": [{"result": o.result, "error": o.error, "device": o.device, "process": o.process}
                                for o in outcomes]}))
 """
@@ -100,6 +113,14 @@ def test_one_and_two_workers_on_a_device_give_the_same_results(one_device):
                  for o in one_worker], one_device)
 
 
+def test_a_fit_runs_on_the_device_or_one_device_sharding_it_is_given(one_device):
+    device = jax.local_devices()[0]
+    result = fit(read_samples(PATHS[0]), "ggx+lambert", device=jax.sharding.SingleDeviceSharding(device))
+    check_equal([{"result": json.loads(json.dumps(result.to_dict())), "error": None}], one_device[:1])
+    with pytest.raises(FitbrdfError, match="expected a jax.Device or a jax.sharding.Sharding, got str"):
+        fit(read_samples(PATHS[0]), "ggx+lambert", device="cpu:0")
+
+
 def start_cli(*args):
     return subprocess.Popen([sys.executable, "-m", "fitbrdf", "fit", *PATHS, "--json", *map(str, args)], cwd=ROOT,
                             env=worker_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -127,6 +148,10 @@ def test_two_devices_and_two_processes_give_the_one_device_results(one_device):
 
     assert len(two_devices["devices"]) == 2
     assert len({o["device"] for o in two_devices["outcomes"]}) == 2, "both devices fitted files"
+    # Each fit's arrays are committed to its worker's device (a jax.sharding.SingleDeviceSharding).
+    assert all(len(devices) == 1 and committed for devices, committed in two_devices["placed"])
+    fitted_on = {o["device"] for o in two_devices["outcomes"] if o["result"] is not None}
+    assert {devices[0] for devices, _ in two_devices["placed"]} == fitted_on
     check_equal(two_devices["outcomes"], one_device)
 
     assert printed[1] == "", "only process 0 prints"

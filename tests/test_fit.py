@@ -181,7 +181,7 @@ def test_the_start_estimates_are_evaluated_in_one_shape_whatever_the_count_of_wi
     data = solve._prepare_data(samples, None, None)
     start = make_model(entry["model"], n_channels=samples.n_channels)
     layout = Layout.of(start)
-    problem = solve._problem(data.stratified(solve.SCOUT_SIZE, 0), jnp.float64, "log")
+    problem = solve._problem(data.stratified(solve.SCOUT_SIZE, 0), jnp.float64, "log", solve.placement_on())
     shapes = []
     evaluate = init._batched_eval
 
@@ -682,8 +682,8 @@ def test_the_polish_on_chunks_of_the_subsets_size_agrees_with_one_problem(monkey
     built = []
     problem = solve._problem
 
-    def recorded(stage, dtype, metric_name, chunk=None, kept_geometry=None):
-        built.append((chunk, problem(stage, dtype, metric_name, chunk, kept_geometry)))
+    def recorded(stage, dtype, metric_name, placement, chunk=None, kept_geometry=None):
+        built.append((chunk, problem(stage, dtype, metric_name, placement, chunk, kept_geometry)))
         return built[-1][1]
 
     monkeypatch.setattr(solve, "_problem", recorded)

@@ -291,17 +291,18 @@ class _KeptGeometry:
             self.entry = _Kept(weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, device, rows, geometry)
 
 
-def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | None = None,
-             kept_geometry: _KeptGeometry | None = None):
+def _problem(stage: Samples | _Selection, dtype, metric_name: str, placement: jax.sharding.Sharding,
+             chunk: int | None = None, kept_geometry: _KeptGeometry | None = None):
     """The stage's _Problem, or with `chunk`, a tuple of _Problems of `chunk` samples each
     (`_over_chunks`), whose passes are the programs compiled for a subset of that size: split
     so, a MERL file's problem on every sample compiled no programs of its own, where its
-    gradient pass and its geometry took 3 s of compiles (2-core CPU).  kept_geometry: the
-    fitting thread's (`_KeptGeometry`), for a problem on a _Selection of the samples."""
+    gradient pass and its geometry took 3 s of compiles (2-core CPU).  placement: where the
+    arrays go (`placement_on`); kept_geometry: the fitting thread's (`_KeptGeometry`), for a
+    problem on a _Selection of the samples."""
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
     # The residual scale's sum of the weights is taken over every sample, not per chunk.
     total_weight = np.asarray(np.sum(samples.weight[rows]), dtype)
-    device = jax.config.jax_default_device
+    device = next(iter(placement.device_set))
     keeps = kept_geometry is not None and isinstance(stage, _Selection)
     kept = kept_geometry.find(samples, rows, dtype, chunk, device) if keeps else None
     if kept is not None:
@@ -316,8 +317,8 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | 
             weight[where], value[where] = samples.weight[rows], samples.value[rows]
         problems = []
         for piece, piece_geometry in zip(_pieces(padded.size, chunk), geometry if chunk else (geometry,)):
-            piece_value = jax.device_put(value[piece])
-            prepared, scale = _data_terms(piece_value, jax.device_put(weight[piece]), total_weight,
+            piece_value = jax.device_put(value[piece], placement)
+            prepared, scale = _data_terms(piece_value, jax.device_put(weight[piece], placement), total_weight,
                                           piece_geometry.cos_i, metric_name)
             problems.append(_Problem(piece_geometry, piece_value, prepared, scale))
         return tuple(problems) if chunk else problems[0]
@@ -329,8 +330,8 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str, chunk: int | 
     weight[n:] = 0.0
     problems = []
     for piece in _pieces(padded.size, chunk):
-        piece_wi, piece_wo, piece_value = (jax.device_put(a[piece]) for a in (wi, wo, value))
-        geometry, prepared, scale = _derived(piece_wi, piece_wo, piece_value, jax.device_put(weight[piece]),
+        piece_wi, piece_wo, piece_value = (jax.device_put(a[piece], placement) for a in (wi, wo, value))
+        geometry, prepared, scale = _derived(piece_wi, piece_wo, piece_value, jax.device_put(weight[piece], placement),
                                              total_weight, metric_name)
         # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
         problems.append(_Problem(geometry._replace(wi=piece_wi, wo=piece_wo), piece_value, prepared, scale))
@@ -888,6 +889,7 @@ def fit(
     cut_angle: float | None = None,
     n_starts: int | None = None,
     energy: bool = True,
+    device=None,
 ) -> FitResult:
     """Fit `model` (a spec such as 'ggx+lambert', or a LobeSum to start from) to `samples`.
 
@@ -895,9 +897,37 @@ def fit(
     weights: per-sample factors (N,) on the sample measure; cut_angle: drop samples with
     theta_i or theta_o above it, in degrees (Ngan et al. use 80); n_starts: starts solved in
     the scout stage (the preset's by default); energy: keep the directional albedo <= 1 at
-    every angle (fitbrdf.fit.constraints).  Returns a FitResult whose status says whether the
-    solver converged; it never raises for a failed solve.
+    every angle (fitbrdf.fit.constraints); device: where the fit runs, a jax.Device or a
+    jax.sharding.Sharding of one device (default: JAX's default device).  Returns a FitResult
+    whose status says whether the solver converged; it never raises for a failed solve.
     """
+    placement = placement_on(device)
+    with jax.default_device(next(iter(placement.device_set))):
+        return _fit(samples, model, loss, preset=preset, solver=solver, max_steps=max_steps, rtol=rtol,
+                    atol=atol, seed=seed, weights=weights, cut_angle=cut_angle, n_starts=n_starts,
+                    energy=energy, placement=placement)
+
+
+def placement_on(device=None) -> jax.sharding.SingleDeviceSharding:
+    """The sharding that puts a fit's arrays on `device`: a jax.Device, a jax.sharding.Sharding
+    of one device, or None for JAX's default device (the thread's `jax.default_device`)."""
+    if device is None:
+        device = jax.config.jax_default_device or jax.devices()[0]
+        device = jax.devices(device)[0] if isinstance(device, str) else device
+    if isinstance(device, jax.sharding.Sharding):
+        if len(device.device_set) != 1:
+            raise FitbrdfError(f"a fit runs on one device; the sharding given spans {len(device.device_set)}")
+        device = next(iter(device.device_set))
+    if not isinstance(device, jax.Device):
+        raise FitbrdfError(f"device: expected a jax.Device or a jax.sharding.Sharding, got {type(device).__name__}")
+    return jax.sharding.SingleDeviceSharding(device)
+
+
+def _fit(samples: Samples, model, loss: str, *, preset, solver, max_steps, rtol, atol, seed, weights, cut_angle,
+         n_starts, energy, placement: jax.sharding.SingleDeviceSharding) -> FitResult:
+    """`fit`, with JAX's default device set to the placement's: the arrays the fit puts
+    (`_problem`) are committed to the placement, and what it computes from them and from
+    Python's numbers runs there."""
     t0 = time.perf_counter()
     init.import_scale_solver_ahead()
     metric = get_metric(loss)
@@ -932,7 +962,7 @@ def fit(
     # first fit of its kind also builds the subset's there, and compiles the later stages'
     # programs beside the scout stage (_compile_ahead); later fits find them compiled, and a
     # fit whose stages' programs are all compiled spent 5-10% more CPU time with the task.
-    device = jax.config.jax_default_device
+    device = next(iter(placement.device_set))
     names = [name for name, _ in stage_data]
     kind = (layout, metric.name, tuple((name, stage.n) for name, stage in stage_data), dtype, str(device))
     ahead = solver == "lm" and names[1:] == ["subset", "polish"] and kind not in _COMPILED_AHEAD
@@ -940,8 +970,8 @@ def fit(
     chunk = _bucket(stage_data[1][1].n) if names[1:] == ["subset", "polish"] else 0
     chunks = {"polish": chunk} if chunk >= CHUNK_MIN and data.n >= CHUNKS_MIN * chunk else {}
     kept_geometry = _KeptGeometry.of_this_thread()
-    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name, chunks.get(name),
-                                  kept_geometry)
+    later = {name: _BUILDS.submit(_on_device, device, _problem, stage, dtype, metric.name, placement,
+                                  chunks.get(name), kept_geometry)
              for name, stage in (stage_data[1:] if ahead else stage_data[1:][-1:])}
     if ahead:
         _COMPILED_AHEAD.add(kind)
@@ -951,7 +981,7 @@ def fit(
         compiled = _compiled(layout, metric.name, solver,
                              *_stage_tolerances(name, index == len(stage_data) - 1, max_steps, rtol, atol))
         t_stage = time.perf_counter()
-        problem = problems[name] = later[name].result() if name in later else _problem(stage, dtype, metric.name)
+        problem = problems[name] = later[name].result() if name in later else _problem(stage, dtype, metric.name, placement)
         record = {"stage": name, "samples": stage.n}
         if u is None:
             starts = init.candidates(layout, start, problem, metric, features, keep_start=user_start)
