@@ -372,6 +372,62 @@ def test_data_that_breaks_energy_conservation_gives_a_fit_with_albedo_at_most_on
     assert rho.value.max() <= 1.0 + 1e-4
 
 
+def test_the_energy_projection_divides_only_the_parameters_a_lobe_is_proportional_to():
+    # Ashikhmin-Shirley's rs is Schlick's F0, its diffuse term goes as rd (1 - rs), Disney's
+    # base_color also tints its specular and sheen: each is affine (the start estimates solve
+    # for it so), but divided by k it does not divide its lobe by k.
+    import equinox as eqx
+
+    from fitbrdf.fit import init
+    from fitbrdf.geometry import local_geometry
+
+    model = make_model("ashikhmin-shirley+ashikhmin-shirley-diffuse+disney+ggx+lambert", n_channels=3)
+    wi, wo, _, above = half_diff_grid(8, 8, 16)
+    geometry = local_geometry(jnp.asarray(wi[above]), jnp.asarray(wo[above]))
+    entries = init._scale_entries(model, geometry)
+    assert entries == [(3, "ks"), (4, "kd")]
+    for index, lobe in enumerate(model.lobes):
+        names = [name for name, (lo, _) in lobe.bounds.items() if lo == 0.0 and name in lobe.per_channel]
+        third = lobe
+        for name in names:
+            third = eqx.tree_at(lambda m, name=name: getattr(m, name), third, getattr(lobe, name) / 3.0)
+        values, scaled = np.asarray(lobe.eval(geometry)), np.asarray(third.eval(geometry))
+        proportional = np.allclose(scaled, values / 3.0, rtol=1e-12, atol=0.0)
+        assert proportional == any(at == index for at, _ in entries), (type(lobe).__name__, names)
+
+
+def test_the_final_projection_leaves_the_scaled_lobes_only_the_albedo_the_penalised_ones_leave():
+    # Lambert's albedo is kd: the first lobe, not among the entries, stands for a lobe the
+    # penalty holds, ended 4e-4 short of the bound.  During the solve the scaled lobe keeps
+    # MIN_ROOM; the final projection (NO_ROOM) gives it what is left.
+    from fitbrdf.fit import constraints
+
+    model = make_model("2lambert", {"lambert1.kd": [0.9996] * 3, "lambert2.kd": [0.3] * 3})
+    entries = ((1, "kd"),)
+    during = constraints.feasible(model, entries)[0]
+    np.testing.assert_allclose(np.asarray(during.lobes[1].kd), constraints.MIN_ROOM, rtol=1e-12)
+    final, factor, _ = constraints.feasible(model, entries, constraints.NO_ROOM)
+    np.testing.assert_allclose(np.asarray(final.lobes[1].kd), 1.0 - 0.9996, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(factor), 0.3 / (1.0 - 0.9996), rtol=1e-9)
+    assert float(np.max(np.asarray(constraints.max_albedo(final)[0]))) <= 1.0 + 1e-12
+
+
+def test_data_that_breaks_energy_conservation_gives_an_ashikhmin_shirley_fit_with_albedo_at_most_one():
+    # The specular lobe has no parameter it is proportional to (its rs is Schlick's F0): the
+    # projection scales the Lambert lobe into the albedo the specular one leaves.  Projected as
+    # a scale too, rs left this fit at albedo 1.043 (its truth's is 1.20), a fit of real felt
+    # at 1.024.
+    truth = {"lambert.kd": [0.95] * 3, "ashikhmin-shirley.rs": [0.1] * 3, "ashikhmin-shirley.n": 20.0}
+    samples = synthesize(make_model("ashikhmin-shirley+lambert", truth), (16, 8, 8))
+    result = fit(samples, "ashikhmin-shirley+lambert", preset="exact")
+    assert result.albedo["constrained"] and max(result.albedo["unconstrained_max_albedo"]) > 1.2
+    assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6
+    from fitbrdf.albedo import directional_albedo
+
+    rho = directional_albedo(result.model, np.radians(np.linspace(0.0, 89.0, 90)), tol=1e-6)
+    assert rho.value.max() <= 1.0 + 1e-4
+
+
 def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained_optimum_is(monkeypatch):
     # The truth of benchmarks/batch_merl.py's synthetic-039: red and green break the bound; held
     # to it, green's albedo moves the shape so that red's optimum is inside (albedo 0.977).

@@ -2,7 +2,8 @@
 
 No single parameterisation keeps a sum of lobes below 1 (each lobe's own bounds do not add
 up), but albedo is proportional to each lobe's linear scale parameter (kd, ks, ...), per
-channel.  So:
+channel: one that the lobe is linear in, not only affine (fitbrdf.fit.init._scale_entries;
+Ashikhmin-Shirley's rs, Schlick's F0, is affine only).  So:
 
 1. every fit measures its largest directional albedo on an angle grid (`max_albedo`);
 2. if that exceeds 1, the fit is solved again on the scout's samples, from its optimum, with
@@ -11,7 +12,7 @@ channel.  So:
    from the albedo quadrature at a fixed order (differentiable in the parameters).  The data
    residuals are the projected model's, so the solve minimises the loss over energy-conserving
    models, with the bound held exactly at every step.  What the projection cannot reach (the
-   albedo of a lobe without a scale parameter in which it is affine) gets penalty residuals;
+   albedo of a lobe without a scale parameter in which it is linear) gets penalty residuals;
 3. the result is refined on the subset's samples (on every sample without a subset stage) by
    Newton's iterations on the same projected loss (fitbrdf.fit.solve: the scout's samples
    left the constrained optimum of every sample up to 1.4e-3 of the loss away), and projected
@@ -39,12 +40,15 @@ from .. import albedo
 # every registered lobe's albedo peaks (Ward and Oren-Nayar rise towards the horizon).
 N_ANGLES, N_AZIMUTHS, THETA_MAX = 16, 4, np.radians(89.0)
 ORDER = 1
-# The lobes without a scale parameter in which they are affine get penalty residuals
+# The lobes without a scale parameter in which they are linear get penalty residuals
 # ENERGY_WEIGHT softplus(SHARPNESS (rho - 1)) / SHARPNESS: smooth, turning over within
 # 1 / SHARPNESS of the bound (a hinge (rho - 1)_+ left Oren-Nayar's full model 2.2 times the
 # loss: Levenberg-Marquardt stalls at its corner).  Where they alone reach the bound, the lobes
 # with one keep at least MIN_ROOM of albedo to be scaled into.
 ENERGY_WEIGHT, SHARPNESS, MIN_ROOM = 100.0, 1e4, 1e-3
+# The room the final projection leaves them (fitbrdf.fit.solve), where the penalised lobes
+# ended within MIN_ROOM of the bound: only what those leave.
+NO_ROOM = 1e-30
 # A measured maximum within this of 1 is quadrature error, not a violation.
 SLACK = 1e-6
 
@@ -57,24 +61,25 @@ def max_albedo(model):
     return albedo.max_directional_albedo(model, **_GRID)
 
 
-def feasible(model, entries):
+def feasible(model, entries, min_room: float = MIN_ROOM):
     """(the model projected onto the bound: its scale parameters `entries` ((lobe index, name)
     pairs) divided per channel by the factor (C,) that brings the albedo to at most 1 at every
-    angle, given that of the lobes without one; that factor, at least 1; penalty residuals (K C,)
-    for the albedo over 1 of the lobes without a scale parameter).  Traceable."""
+    angle, given that of the lobes without one, leaving them at least min_room; that factor,
+    at least 1; penalty residuals (K C,) for the albedo over 1 of the lobes without a scale
+    parameter).  Traceable."""
     per_lobe, _ = albedo.lobe_albedo_grids(model, **_GRID)
     scaled = {index for index, _ in entries}
     zero = jnp.zeros_like(per_lobe[0])
     scalable = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k in scaled], zero)
     fixed = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k not in scaled], zero)
-    factor = jnp.maximum(jnp.max(scalable / jnp.maximum(1.0 - fixed, MIN_ROOM), axis=0), 1.0)
+    factor = jnp.maximum(jnp.max(scalable / jnp.maximum(1.0 - fixed, min_room), axis=0), 1.0)
     for index, name in entries:
         model = eqx.tree_at(lambda m: getattr(m.lobes[index], name), model, getattr(model.lobes[index], name) / factor)
     return model, factor, (ENERGY_WEIGHT / SHARPNESS) * jax.nn.softplus(SHARPNESS * (fixed - 1.0)).ravel()
 
 
 def scale_down(model, entries, factor):
-    """The model with its affine scale parameters divided by factor (C,) where factor > 1."""
+    """The model with its linear scale parameters divided by factor (C,) where factor > 1."""
     from .init import _set
 
     divide = np.maximum(np.asarray(factor, dtype=float), 1.0)

@@ -232,9 +232,38 @@ def _affine_scales(layout: Layout, x: np.ndarray, geometry) -> list:
 
 
 def _scale_entries(model: LobeSum, geometry):
-    """(lobe index, name) of per-channel parameters with lower bound 0 in which f is affine."""
+    """(lobe index, name) of per-channel parameters with lower bound 0 in which the lobe is
+    linear: affine (`_affine_scales`), and together homogeneous, so that dividing them by k
+    divides the lobe by k (the energy bound's projection, fitbrdf.fit.constraints).  Tested
+    with them all at 1/2 and at 1/4, whatever the model's values (one at 0 hides a product).
+    Affine only: Ashikhmin-Shirley's rs (Schlick's F0: the lobe's Fresnel factor is (1 -
+    cos_d)^5 at rs = 0), the rd and rs of its diffuse term (rd (1 - rs)) and Disney's
+    base_color (its specular and sheen terms); projected as scales, they left the albedo of
+    fits over 1 (a fit of real felt 1.024)."""
     layout = Layout.of(model)
-    return [(layout.labels.index(e.label), e.name) for e in _affine_scales(layout, layout.physical_vector(model), geometry)]
+    affine = [(layout.labels.index(e.label), e.name) for e in _affine_scales(layout, layout.physical_vector(model), geometry)]
+    linear = []
+    for index, lobe in enumerate(model.lobes):
+        names = [name for at, name in affine if at == index]
+        if names:
+            gap, largest = (float(v) for v in _linearity_gap(_with_all(lobe, names, 0.5), _with_all(lobe, names, 0.25),
+                                                             geometry))
+            if gap <= _AFFINE_RTOL * largest:
+                linear += [(index, name) for name in names]
+    return linear
+
+
+def _with_all(lobe, names, value):
+    """The lobe with the parameters `names` set to value."""
+    return functools.reduce(lambda l, name: eqx.tree_at(lambda m: getattr(m, name), l,
+                                                         jnp.full_like(getattr(l, name), value)), names, lobe)
+
+
+@program("linearity gap")
+def _linearity_gap(lobe, halved, geometry):
+    """(largest |halved - lobe / 2|, largest |lobe|) over the geometry."""
+    values = lobe.eval(geometry)
+    return jnp.max(jnp.abs(halved.eval(geometry) - 0.5 * values)), jnp.max(jnp.abs(values))
 
 
 _IMPORTING_AHEAD = threading.Lock()

@@ -1064,7 +1064,7 @@ def _fit(samples: Samples, model, loss: str, *, preset, solver, max_steps, rtol,
             u_new, result, taken, _, energy_curvature = compiled["solve"](u_start, problems["scout"])
             steps += int(taken)
             u_solved, solve_status = _finite_or(u_new, u_start, _status_name(result))
-            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries)
+            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries, constraints.MIN_ROOM)
             u = layout.compiled_to_unconstrained(fitted)
             inside = restart < ENERGY_RESTARTS and _lower_inside(layout, fitted, entries, np.asarray(factor) > 1.0,
                                                                   scout_losses, problems["scout"])
@@ -1086,9 +1086,16 @@ def _fit(samples: Samples, model, loss: str, *, preset, solver, max_steps, rtol,
                 u_solved, energy_curvature, max(rtol, polish_rtol) if refine_on == "subset" else rtol, atol,
                 ENERGY_REFINE_ITERATIONS, ENERGY_REFINE_RETRIES, _projected_step)
             refined[refine_on] = (int(taken), why)
-            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries)
+            fitted, factor, _ = _feasible(layout.compiled_to_model(u_solved), entries, constraints.MIN_ROOM)
             u = layout.compiled_to_unconstrained(fitted)
         rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
+        if rho.max() > 1.0 + ROUNDING_MARGIN:
+            # The lobes held by the penalty ended within MIN_ROOM of the bound, and the others
+            # were left MIN_ROOM (disney+lambert on real malachite: albedo 1.00059); they get
+            # only what is left.
+            fitted = _feasible(fitted, entries, constraints.NO_ROOM)[0]
+            u = layout.compiled_to_unconstrained(fitted)
+            rho, theta_at = (np.asarray(v) for v in _max_albedo(fitted))
         if rho.max() > 1.0:  # by rounding, a few ulp
             fitted = constraints.scale_down(fitted, entries, np.where(rho > 1.0, 1.0 + ROUNDING_MARGIN, 1.0))
             u = layout.compiled_to_unconstrained(fitted)
@@ -1189,7 +1196,7 @@ def _projected_step(at: dict, curvature: np.ndarray) -> np.ndarray:
 
 
 _max_albedo = Program(constraints.max_albedo, "max albedo")
-_feasible = Program(constraints.feasible, "feasible", static_argnums=(1,))
+_feasible = Program(constraints.feasible, "feasible", static_argnums=(1, 2))
 
 
 def _losses_padded(losses: Program, rows: int, starts, problem) -> np.ndarray:
