@@ -372,28 +372,33 @@ def test_data_that_breaks_energy_conservation_gives_a_fit_with_albedo_at_most_on
     assert rho.value.max() <= 1.0 + 1e-4
 
 
-def test_the_energy_projection_divides_only_the_parameters_a_lobe_is_proportional_to():
-    # Ashikhmin-Shirley's rs is Schlick's F0, its diffuse term goes as rd (1 - rs), Disney's
-    # base_color also tints its specular and sheen: each is affine (the start estimates solve
-    # for it so), but divided by k it does not divide its lobe by k.
-    import equinox as eqx
-
-    from fitbrdf.fit import init
+def test_the_energy_projection_brings_lobes_affine_in_their_scales_to_the_bound():
+    # Ashikhmin-Shirley's rs is Schlick's F0 (the lobe does not vanish at 0), its diffuse
+    # term goes as rd (1 - rs) (rd is linear, rs not even affine with rd), Disney's base_color
+    # also tints its specular and sheen, by its luminance.  Divided as if their lobes were
+    # linear in them, fits ended over the bound (real felt 1.024, malachite 1.102).
+    from fitbrdf.fit import constraints, init
+    from fitbrdf.fit.constraints import ScaleEntry
     from fitbrdf.geometry import local_geometry
 
-    model = make_model("ashikhmin-shirley+ashikhmin-shirley-diffuse+disney+ggx+lambert", n_channels=3)
     wi, wo, _, above = half_diff_grid(8, 8, 16)
     geometry = local_geometry(jnp.asarray(wi[above]), jnp.asarray(wo[above]))
-    entries = init._scale_entries(model, geometry)
-    assert entries == [(3, "ks"), (4, "kd")]
-    for index, lobe in enumerate(model.lobes):
-        names = [name for name, (lo, _) in lobe.bounds.items() if lo == 0.0 and name in lobe.per_channel]
-        third = lobe
-        for name in names:
-            third = eqx.tree_at(lambda m, name=name: getattr(m, name), third, getattr(lobe, name) / 3.0)
-        values, scaled = np.asarray(lobe.eval(geometry)), np.asarray(third.eval(geometry))
-        proportional = np.allclose(scaled, values / 3.0, rtol=1e-12, atol=0.0)
-        assert proportional == any(at == index for at, _ in entries), (type(lobe).__name__, names)
+    model = make_model("ashikhmin-shirley+ashikhmin-shirley-diffuse+disney+ggx+lambert", n_channels=3)
+    entries = tuple(init._scale_entries(model, geometry))
+    assert entries == (ScaleEntry(0, "rs", offset=True), ScaleEntry(1, "rd"),
+                       ScaleEntry(2, "base_color", offset=True, coupled=True), ScaleEntry(3, "ks"), ScaleEntry(4, "kd"))
+    assert np.all(np.asarray(constraints.max_albedo(model)[0]) > 2.0)
+    projected = constraints.feasible(model, entries)[0]
+    np.testing.assert_allclose(np.asarray(constraints.max_albedo(projected)[0]), 1.0, rtol=1e-9)
+    # Coupled: one factor for every channel, so only the brightest reaches the bound.
+    tinted = make_model("disney+lambert", {"disney.specular_tint": 0.5, "disney.sheen": 0.5, "disney.sheen_tint": 0.5,
+                                           "lambert.kd": [0.9, 0.5, 0.2]})
+    entries = tuple(init._scale_entries(tinted, geometry))
+    assert entries == (ScaleEntry(0, "base_color", offset=True, coupled=True), ScaleEntry(1, "kd"))
+    projected, factor, _ = constraints.feasible(tinted, entries)
+    rho = np.asarray(constraints.max_albedo(projected)[0])
+    assert rho.max() == pytest.approx(1.0, rel=1e-9) and np.all(rho < 1.0 + 1e-9)
+    assert np.ptp(np.asarray(factor)) == 0.0 and float(factor[0]) > 1.5
 
 
 def test_the_final_projection_leaves_the_scaled_lobes_only_the_albedo_the_penalised_ones_leave():
@@ -403,7 +408,7 @@ def test_the_final_projection_leaves_the_scaled_lobes_only_the_albedo_the_penali
     from fitbrdf.fit import constraints
 
     model = make_model("2lambert", {"lambert1.kd": [0.9996] * 3, "lambert2.kd": [0.3] * 3})
-    entries = ((1, "kd"),)
+    entries = (constraints.ScaleEntry(1, "kd"),)
     during = constraints.feasible(model, entries)[0]
     np.testing.assert_allclose(np.asarray(during.lobes[1].kd), constraints.MIN_ROOM, rtol=1e-12)
     final, factor, _ = constraints.feasible(model, entries, constraints.NO_ROOM)
@@ -445,7 +450,7 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     assert fit(nudged, "ggx+lambert", preset="exact").loss_value == pytest.approx(result.loss_value, rel=1e-6)
     # A local minimum over energy-conserving models: no nearby one projected onto the bound fits
     # better (the solve's samples are these: fewer than the scout's).
-    from fitbrdf.fit.constraints import max_albedo, scale_down
+    from fitbrdf.fit.constraints import ScaleEntry, max_albedo, scale_down
 
     layout = Layout.of(result.model)
     x = layout.physical_vector(result.model)
@@ -459,7 +464,7 @@ def test_the_energy_stage_holds_a_channel_inside_the_bound_where_its_constrained
     assert loss_at(result.model) == pytest.approx(result.loss_value, rel=1e-12)
     for _ in range(12):
         model = layout.from_physical(jnp.asarray(x * (1.0 + 2e-3 * rng.normal(size=x.shape))))
-        model = scale_down(model, [(0, "ks"), (1, "kd")], np.asarray(max_albedo(model)[0]))
+        model = scale_down(model, [ScaleEntry(0, "ks"), ScaleEntry(1, "kd")], np.asarray(max_albedo(model)[0]))
         assert loss_at(model) >= result.loss_value * (1.0 - 1e-9)
     # Without the check for a lower loss inside, the solve leaves red on the bound.
     from fitbrdf.fit import solve
@@ -495,7 +500,8 @@ def test_the_energy_stages_refinement_reaches_the_constrained_optimum_an_indepen
     @jax.jit
     def loss_and_gradient(u):
         def loss(u):
-            model, _, _ = constraints.feasible(layout.to_model(u), ((0, "ks"), (1, "kd")))
+            entries = (constraints.ScaleEntry(0, "ks"), constraints.ScaleEntry(1, "kd"))
+            model, _, _ = constraints.feasible(layout.to_model(u), entries)
             f = model.eval(geometry)
             return metric_error(metric, f, jnp.asarray(samples.value), geometry.cos_i, jnp.asarray(samples.weight))
 

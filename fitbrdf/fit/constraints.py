@@ -28,6 +28,7 @@ measurement.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -61,20 +62,50 @@ def max_albedo(model):
     return albedo.max_directional_albedo(model, **_GRID)
 
 
+class ScaleEntry(NamedTuple):
+    """A lobe's parameter that the projection divides (fitbrdf.fit.init._scale_entries): the
+    lobe is affine in it, with an albedo of its own where it is 0 (`offset`: Ashikhmin-
+    Shirley's rs, Schlick's F0; Disney's base_color), and one channel's value may change the
+    others' (`coupled`: Disney's tints divide base_color by its luminance), where the factor
+    is the same for every channel."""
+
+    index: int
+    name: str
+    offset: bool = False
+    coupled: bool = False
+
+
 def feasible(model, entries, min_room: float = MIN_ROOM):
-    """(the model projected onto the bound: its scale parameters `entries` ((lobe index, name)
-    pairs) divided per channel by the factor (C,) that brings the albedo to at most 1 at every
-    angle, given that of the lobes without one, leaving them at least min_room; that factor,
-    at least 1; penalty residuals (K C,) for the albedo over 1 of the lobes without a scale
-    parameter).  Traceable."""
+    """(the model projected onto the bound: its scale parameters `entries` (ScaleEntry) divided
+    per channel (by one for every channel where one is coupled) by the factor (C,) that brings
+    the albedo to at most 1 at every angle, given the albedo the lobes have without them
+    (their offsets, and the lobes without one), leaving them at least min_room; that factor,
+    at least 1; penalty residuals (K C,) for that albedo over 1).  Traceable."""
     per_lobe, _ = albedo.lobe_albedo_grids(model, **_GRID)
-    scaled = {index for index, _ in entries}
+    offsets = {}
+    if any(entry.offset for entry in entries):
+        # Affine in the entry: the offset is the albedo's limit at 0, 2 rho(p / 2) - rho(p) (at
+        # 0 itself a lobe may switch: Disney's tints divide by a luminance of 0).
+        halved = model
+        for entry in entries:
+            if entry.offset:
+                halved = eqx.tree_at(lambda m, e=entry: getattr(m.lobes[e.index], e.name), halved,
+                                     getattr(model.lobes[entry.index], entry.name) / 2.0)
+        halved_grids, _ = albedo.lobe_albedo_grids(halved, **_GRID)
+        offsets = {entry.index: 2.0 * halved_grids[entry.index] - per_lobe[entry.index]
+                   for entry in entries if entry.offset}
+    scaled = {entry.index for entry in entries}
     zero = jnp.zeros_like(per_lobe[0])
-    scalable = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k in scaled], zero)
-    fixed = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k not in scaled], zero)
+    scalable = functools.reduce(jnp.add, [rho - offsets[k] if k in offsets else rho
+                                          for k, rho in enumerate(per_lobe) if k in scaled], zero)
+    fixed = functools.reduce(jnp.add, [rho for k, rho in enumerate(per_lobe) if k not in scaled]
+                             + list(offsets.values()), zero)
     factor = jnp.maximum(jnp.max(scalable / jnp.maximum(1.0 - fixed, min_room), axis=0), 1.0)
-    for index, name in entries:
-        model = eqx.tree_at(lambda m: getattr(m.lobes[index], name), model, getattr(model.lobes[index], name) / factor)
+    if any(entry.coupled for entry in entries):
+        factor = jnp.full_like(factor, jnp.max(factor))
+    for entry in entries:
+        model = eqx.tree_at(lambda m, e=entry: getattr(m.lobes[e.index], e.name), model,
+                            getattr(model.lobes[entry.index], entry.name) / factor)
     return model, factor, (ENERGY_WEIGHT / SHARPNESS) * jax.nn.softplus(SHARPNESS * (fixed - 1.0)).ravel()
 
 
@@ -83,6 +114,8 @@ def scale_down(model, entries, factor):
     from .init import _set
 
     divide = np.maximum(np.asarray(factor, dtype=float), 1.0)
-    for index, name in entries:
-        model = _set(model, index, name, np.asarray(getattr(model.lobes[index], name)) / divide)
+    if any(entry.coupled for entry in entries):
+        divide = np.full_like(divide, divide.max())
+    for entry in entries:
+        model = _set(model, entry.index, entry.name, np.asarray(getattr(model.lobes[entry.index], entry.name)) / divide)
     return model

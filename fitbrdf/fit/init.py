@@ -231,39 +231,60 @@ def _affine_scales(layout: Layout, x: np.ndarray, geometry) -> list:
     return [e for e, c, d in zip(maybe, curvature, span) if c <= _AFFINE_RTOL * d]
 
 
-def _scale_entries(model: LobeSum, geometry):
-    """(lobe index, name) of per-channel parameters with lower bound 0 in which the lobe is
-    linear: affine (`_affine_scales`), and together homogeneous, so that dividing them by k
-    divides the lobe by k (the energy bound's projection, fitbrdf.fit.constraints).  Tested
-    with them all at 1/2 and at 1/4, whatever the model's values (one at 0 hides a product).
-    Affine only: Ashikhmin-Shirley's rs (Schlick's F0: the lobe's Fresnel factor is (1 -
-    cos_d)^5 at rs = 0), the rd and rs of its diffuse term (rd (1 - rs)) and Disney's
-    base_color (its specular and sheen terms); projected as scales, they left the albedo of
-    fits over 1 (a fit of real felt 1.024)."""
+def _scale_entries(model: LobeSum, geometry) -> list:
+    """The parameters the energy bound's projection divides (constraints.ScaleEntry), one per
+    lobe at most: per-channel, with lower bound 0, the lobe affine in it (`_affine_scales`),
+    also along any ray of channel values (tested at distinct channel values 1/4, 1/2 and 3/4
+    of a ray, whatever the model's); linear where a lobe has one, else with the offset the
+    lobe tends to as it tends to 0.  Ashikhmin-Shirley's rs (Schlick's F0) has one; its diffuse term goes as
+    rd (1 - rs): rd is linear; Disney's base_color has one and is coupled (its tints divide it
+    by its luminance).  Divided as if the lobe were linear in them, they left fits over the
+    bound (real felt 1.024, malachite 1.102)."""
     layout = Layout.of(model)
     affine = [(layout.labels.index(e.label), e.name) for e in _affine_scales(layout, layout.physical_vector(model), geometry)]
-    linear = []
+    entries = []
     for index, lobe in enumerate(model.lobes):
-        names = [name for at, name in affine if at == index]
-        if names:
-            gap, largest = (float(v) for v in _linearity_gap(_with_all(lobe, names, 0.5), _with_all(lobe, names, 0.25),
-                                                             geometry))
-            if gap <= _AFFINE_RTOL * largest:
-                linear += [(index, name) for name in names]
-    return linear
+        tested = [_scale_entry(lobe, index, name, geometry) for at, name in affine if at == index]
+        tested = [entry for entry in tested if entry is not None]
+        linear = [entry for entry in tested if not entry.offset]
+        if tested:
+            entries.append((linear or tested)[0])
+    return entries
 
 
-def _with_all(lobe, names, value):
-    """The lobe with the parameters `names` set to value."""
-    return functools.reduce(lambda l, name: eqx.tree_at(lambda m: getattr(m, name), l,
-                                                         jnp.full_like(getattr(l, name), value)), names, lobe)
+def _scale_entry(lobe, index: int, name: str, geometry):
+    """The ScaleEntry of the lobe's parameter `name`, or None where the lobe is not affine in
+    it along a ray of distinct channel values: tested at the lobe's other values and at the
+    middle of their bounds, where a term they switch off at the first (Disney's tints at 0)
+    is on."""
+    from .constraints import ScaleEntry
+
+    current = getattr(lobe, name)
+    ray = jnp.linspace(1.0, 0.6, current.shape[-1], dtype=current.dtype)
+    moved = 0.5 * ray.at[0].set(0.2)
+    middle = lobe
+    for other, (lo, hi) in lobe.bounds.items():
+        if other != name and lo is not None and hi is not None and np.isfinite(lo) and np.isfinite(hi):
+            middle = eqx.tree_at(lambda m, o=other: getattr(m, o), middle,
+                                 jnp.full_like(getattr(lobe, other), 0.5 * (lo + hi)))
+    offset = coupled = False
+    for probed in (lobe, middle):
+        def values(value, probed=probed):
+            return np.asarray(_lobe_values(eqx.tree_at(lambda m: getattr(m, name), probed, value), geometry))
+
+        # Not at 0, where a lobe may switch (Disney's tints divide by a luminance of 0).
+        quarter, half, three_quarters = (values(t * ray) for t in (0.25, 0.5, 0.75))
+        tolerance = _AFFINE_RTOL * max(np.abs(half).max(), np.finfo(float).tiny)
+        if np.abs(half - 0.5 * (quarter + three_quarters)).max() > tolerance:
+            return None
+        offset |= bool(np.abs(2.0 * quarter - half).max() > tolerance)
+        coupled |= bool(current.shape[-1] > 1 and np.abs(values(moved)[:, 1:] - half[:, 1:]).max() > tolerance)
+    return ScaleEntry(index, name, offset=offset, coupled=coupled)
 
 
-@program("linearity gap")
-def _linearity_gap(lobe, halved, geometry):
-    """(largest |halved - lobe / 2|, largest |lobe|) over the geometry."""
-    values = lobe.eval(geometry)
-    return jnp.max(jnp.abs(halved.eval(geometry) - 0.5 * values)), jnp.max(jnp.abs(values))
+@program("lobe values")
+def _lobe_values(lobe, geometry):
+    return lobe.eval(geometry)
 
 
 _IMPORTING_AHEAD = threading.Lock()
