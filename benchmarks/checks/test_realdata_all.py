@@ -1,7 +1,8 @@
 """Real measurements: every material of tests/test_realdata.py converges (the suite runs one),
 the subsampling presets reach the exact preset's loss (three fits of 137,100 samples), the
-default preset reaches it on two full MERL grids whose optimum lies on a bound, and on every
-real material a model fits at least as well as one it contains; about five minutes on a
+default preset reaches it on two full MERL grids whose optimum lies on a bound, on every
+real material a model fits at least as well as one it contains, and every model of the zoo
+keeps the energy bound on four materials whose fits break it; about thirteen minutes on a
 2-core CPU."""
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ import pytest
 from test_realdata import CASES, REALDATA, check_converges, nbrdf, real_fit, real_samples
 
 from fitbrdf import Samples, fit, half_diff_grid
+from fitbrdf.compare import zoo_specs
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -73,3 +75,23 @@ def test_a_model_that_contains_another_fits_every_real_material_at_least_as_well
         assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6, result.albedo
     losses = [result.loss_value for result in results]
     assert losses[1] <= losses[0] * (1.0 + 1e-7) and losses[2] <= losses[1] * (1.0 + 1e-7), losses
+
+
+# Bright (felt, spectralon) and glossy (malachite, mint) materials whose fits break the bound
+# with one model or another of the zoo.
+ENERGY_MATERIALS = ["rgl-isotropic/acrylic_felt_white_rgb", "rgl-isotropic/cc_green_malachite_rgb",
+                    "rgl-isotropic/chm_mint_rgb", "rgl-isotropic/spectralon_rgb"]
+
+
+@pytest.mark.parametrize("spec", zoo_specs())
+def test_every_zoo_model_keeps_the_energy_bound_on_real_materials_that_break_it(spec):
+    # Found by this check: Ashikhmin-Shirley's rs (Schlick's F0) and Disney's base_color,
+    # divided by the projection as if their lobes were linear in them, left fits at 1.024 (felt)
+    # and 1.09 (malachite); with the penalty alone, Disney on mint ran its 128 steps to twice
+    # the loss of the fit within the bound.
+    for name in ENERGY_MATERIALS:
+        result = fit(real_samples(name), spec, "log")
+        assert np.isfinite(result.loss_value), (name, result.stages)
+        assert max(result.albedo["max_albedo"]) <= 1.0 + 1e-6, (name, result.albedo)
+        if result.albedo["constrained"]:
+            assert result.stages[-1]["solve_status"] == "successful", (name, result.stages[-1])

@@ -1,9 +1,9 @@
 """Energy conservation of a fit: directional albedo rho(wo) <= 1 at every angle.
 
 No single parameterisation keeps a sum of lobes below 1 (each lobe's own bounds do not add
-up), but albedo is proportional to each lobe's linear scale parameter (kd, ks, ...), per
-channel: one that the lobe is linear in, not only affine (fitbrdf.fit.init._scale_entries;
-Ashikhmin-Shirley's rs, Schlick's F0, is affine only).  So:
+up), but albedo is affine in each lobe's scale parameter (kd, ks, ...), per channel: linear
+in most, with an offset in some (Ashikhmin-Shirley's rs is Schlick's F0), coupled across
+channels in Disney's base_color (`ScaleEntry`, found by fitbrdf.fit.init._scale_entries).  So:
 
 1. every fit measures its largest directional albedo on an angle grid (`max_albedo`);
 2. if that exceeds 1, the fit is solved again on the scout's samples, from its optimum, with
@@ -12,7 +12,7 @@ Ashikhmin-Shirley's rs, Schlick's F0, is affine only).  So:
    from the albedo quadrature at a fixed order (differentiable in the parameters).  The data
    residuals are the projected model's, so the solve minimises the loss over energy-conserving
    models, with the bound held exactly at every step.  What the projection cannot reach (the
-   albedo of a lobe without a scale parameter in which it is linear) gets penalty residuals;
+   albedo of a lobe without a scale parameter, and the offsets) gets penalty residuals;
 3. the result is refined on the subset's samples (on every sample without a subset stage) by
    Newton's iterations on the same projected loss (fitbrdf.fit.solve: the scout's samples
    left the constrained optimum of every sample up to 1.4e-3 of the loss away), and projected
@@ -41,7 +41,7 @@ from .. import albedo
 # every registered lobe's albedo peaks (Ward and Oren-Nayar rise towards the horizon).
 N_ANGLES, N_AZIMUTHS, THETA_MAX = 16, 4, np.radians(89.0)
 ORDER = 1
-# The lobes without a scale parameter in which they are linear get penalty residuals
+# The lobes without a scale parameter, with the offsets of those with one, get penalty residuals
 # ENERGY_WEIGHT softplus(SHARPNESS (rho - 1)) / SHARPNESS: smooth, turning over within
 # 1 / SHARPNESS of the bound (a hinge (rho - 1)_+ left Oren-Nayar's full model 2.2 times the
 # loss: Levenberg-Marquardt stalls at its corner).  Where they alone reach the bound, the lobes
@@ -110,7 +110,8 @@ def feasible(model, entries, min_room: float = MIN_ROOM):
 
 
 def scale_down(model, entries, factor):
-    """The model with its linear scale parameters divided by factor (C,) where factor > 1."""
+    """The model with its scale parameters `entries` divided by factor (C,) where factor > 1
+    (by the largest for every channel where one is coupled)."""
     from .init import _set
 
     divide = np.maximum(np.asarray(factor, dtype=float), 1.0)
