@@ -181,7 +181,8 @@ def test_the_start_estimates_are_evaluated_in_one_shape_whatever_the_count_of_wi
     data = solve._prepare_data(samples, None, None)
     start = make_model(entry["model"], n_channels=samples.n_channels)
     layout = Layout.of(start)
-    problem = solve._problem(data.stratified(solve.SCOUT_SIZE, 0), jnp.float64, "log", solve.placement_on())
+    problem = solve._problem(data.stratified(solve.SCOUT_SIZE, 0), jnp.float64, "log",
+                             jax.sharding.SingleDeviceSharding(solve.fit_device()))
     shapes = []
     evaluate = init._batched_eval
 

@@ -11,8 +11,8 @@ solve.py measured that cost on three starts).
 
 Within a process, worker threads (`workers_for(device)` per device: two on a CPU, one on an
 accelerator; `devices`, default jax.local_devices()) take the next file from a shared queue
-and fit it on their device, a jax.sharding.SingleDeviceSharding of it (`fit`'s `device`: the
-fit commits the arrays it puts to it and makes the device the thread's default, so that its
+and fit it on their device (`fit`'s `device`: the fit commits the arrays it puts to a
+jax.sharding.SingleDeviceSharding of it and makes it the thread's default device, so that its
 programs run there), while a reader thread of each reads the file after it.  JAX releases
 the GIL while a device computes, so the devices and workers work at once and reading
 overlaps fitting.  On a CPU, JAX has one device unless XLA_FLAGS asks for more
@@ -69,7 +69,7 @@ def cpu_devices_flag(count: int) -> str:
     return f"--xla_force_host_platform_device_count={int(count)}"
 
 
-def _fit_one(path: str, model, reading: Future, placement: jax.sharding.Sharding, fit_options) -> Outcome:
+def _fit_one(path: str, model, reading: Future, device, fit_options) -> Outcome:
     """Fit the file whose reading (a Future of its Samples) was started ahead; time_s counts
     from when this file's turn came, so it includes any wait for the reading to end."""
     from .solve import fit
@@ -77,12 +77,11 @@ def _fit_one(path: str, model, reading: Future, placement: jax.sharding.Sharding
     start = time.perf_counter()
     result = error = None
     try:
-        result = fit(reading.result(), model, device=placement, **fit_options).to_dict()
+        result = fit(reading.result(), model, device=device, **fit_options).to_dict()
     except FitbrdfError as exc:
         error = str(exc)
     except OSError as exc:
         error = f"{exc.filename or path}: {exc.strerror or exc}"
-    device = next(iter(placement.device_set))
     return Outcome(path, result, error, str(device), jax.process_index(), time.perf_counter() - start)
 
 
@@ -115,7 +114,6 @@ def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None, worker
     failures: list[BaseException] = []
 
     def worker(device):
-        placement = jax.sharding.SingleDeviceSharding(device)
         # Each worker reads its next file while it fits the current one: reading and checking
         # a MERL file takes about a fifth of a warm fit's time, and numpy's file reads and
         # copies release the GIL.
@@ -132,7 +130,7 @@ def fit_files(paths: Sequence[str], model="ggx+lambert", *, devices=None, worker
                 index, reading = pending
                 pending = read_next()
                 try:
-                    outcome = _fit_one(paths[index], model, reading, placement, fit_options)
+                    outcome = _fit_one(paths[index], model, reading, device, fit_options)
                 except BaseException as exc:  # a bug, not bad input: re-raised in the caller
                     failures.append(exc)
                     return

@@ -233,18 +233,17 @@ def _affine_scales(layout: Layout, x: np.ndarray, geometry) -> list:
 
 def _scale_entries(model: LobeSum, geometry) -> list:
     """The parameters the energy bound's projection divides (constraints.ScaleEntry), one per
-    lobe at most: per-channel, with lower bound 0, the lobe affine in it (`_affine_scales`),
-    also along a ray of distinct channel values (`_scale_entry`); a linear one where the lobe
-    has one, else one with an offset (what the lobe tends to as it tends to 0).
+    lobe at most: per-channel, with lower bound 0, the lobe affine in it along a ray of
+    distinct channel values (`_scale_entry`); a linear one where the lobe has one, else one
+    with an offset (what the lobe tends to as it tends to 0).
     Ashikhmin-Shirley's rs (Schlick's F0) has an offset; its diffuse term goes as rd (1 - rs),
     and rd is linear; Disney's base_color has an offset and is coupled (its tints divide it by
     its luminance).  Divided as if their lobes were linear in them, they left fits over the
     bound (real felt 1.024, malachite 1.09)."""
-    layout = Layout.of(model)
-    affine = [(layout.labels.index(e.label), e.name) for e in _affine_scales(layout, layout.physical_vector(model), geometry)]
     entries = []
     for index, lobe in enumerate(model.lobes):
-        tested = [_scale_entry(lobe, index, name, geometry) for at, name in affine if at == index]
+        tested = [_scale_entry(lobe, index, name, geometry) for name, (lo, _) in lobe.bounds.items()
+                  if lo == 0.0 and name in lobe.per_channel]
         tested = [entry for entry in tested if entry is not None]
         linear = [entry for entry in tested if not entry.offset]
         if tested:

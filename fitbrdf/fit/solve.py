@@ -234,7 +234,7 @@ class _Kept(NamedTuple):
     wo: weakref.ref
     dtype: object
     chunk: int | None
-    device: object
+    placement: object
     rows: np.ndarray  # sorted
     geometry: object
 
@@ -271,12 +271,12 @@ class _KeptGeometry:
             kept = cls._threads.kept = cls()
         return kept
 
-    def find(self, samples: Samples, rows: np.ndarray, dtype, chunk, device):
+    def find(self, samples: Samples, rows: np.ndarray, dtype, chunk, placement):
         """(rows kept, geometry, positions of `rows` in the rows kept or None where they are
         all of them), or None."""
         kept = self.entry
         if (kept is None or kept.wi() is not samples.wi or kept.wo() is not samples.wo
-                or (kept.dtype, kept.chunk, kept.device) != (dtype, chunk, device)):
+                or (kept.dtype, kept.chunk, kept.placement) != (dtype, chunk, placement)):
             return None
         kept_rows, geometry = kept.rows, kept.geometry
         if rows.size == kept_rows.size:
@@ -286,9 +286,10 @@ class _KeptGeometry:
         where = np.minimum(np.searchsorted(kept_rows, rows), kept_rows.size - 1)
         return (kept_rows, geometry, where) if np.array_equal(kept_rows[where], rows) else None
 
-    def keep(self, samples: Samples, rows: np.ndarray, dtype, chunk, device, geometry) -> None:
+    def keep(self, samples: Samples, rows: np.ndarray, dtype, chunk, placement, geometry) -> None:
         if is_frozen(samples.wi) and is_frozen(samples.wo) and np.all(rows[1:] > rows[:-1]):
-            self.entry = _Kept(weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, device, rows, geometry)
+            self.entry = _Kept(weakref.ref(samples.wi), weakref.ref(samples.wo), dtype, chunk, placement, rows,
+                               geometry)
 
 
 def _problem(stage: Samples | _Selection, dtype, metric_name: str, placement: jax.sharding.Sharding,
@@ -296,15 +297,14 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str, placement: ja
     """The stage's _Problem, or with `chunk`, a tuple of _Problems of `chunk` samples each
     (`_over_chunks`), whose passes are the programs compiled for a subset of that size: split
     so, a MERL file's problem on every sample compiled no programs of its own, where its
-    gradient pass and its geometry took 3 s of compiles (2-core CPU).  placement: where the
-    arrays go (`placement_on`); kept_geometry: the fitting thread's (`_KeptGeometry`), for a
-    problem on a _Selection of the samples."""
+    gradient pass and its geometry took 3 s of compiles (2-core CPU).  placement: the
+    sharding the arrays are committed to (one device's); kept_geometry: the fitting thread's
+    (`_KeptGeometry`), for a problem on a _Selection of the samples."""
     samples, rows = (stage.samples, stage.index) if isinstance(stage, _Selection) else (stage, np.arange(stage.n))
     # The residual scale's sum of the weights is taken over every sample, not per chunk.
     total_weight = np.asarray(np.sum(samples.weight[rows]), dtype)
-    device = next(iter(placement.device_set))
     keeps = kept_geometry is not None and isinstance(stage, _Selection)
-    kept = kept_geometry.find(samples, rows, dtype, chunk, device) if keeps else None
+    kept = kept_geometry.find(samples, rows, dtype, chunk, placement) if keeps else None
     if kept is not None:
         kept_rows, geometry, where = kept
         padded = _padded(kept_rows, chunk)
@@ -336,7 +336,7 @@ def _problem(stage: Samples | _Selection, dtype, metric_name: str, placement: ja
         # The inputs join the problem as they are: returned from the compiled pass, XLA copied them.
         problems.append(_Problem(geometry._replace(wi=piece_wi, wo=piece_wo), piece_value, prepared, scale))
     if keeps:
-        kept_geometry.keep(samples, rows, dtype, chunk, device,
+        kept_geometry.keep(samples, rows, dtype, chunk, placement,
                            tuple(p.geometry for p in problems) if chunk else problems[0].geometry)
     return tuple(problems) if chunk else problems[0]
 
@@ -901,16 +901,16 @@ def fit(
     jax.sharding.Sharding of one device (default: JAX's default device).  Returns a FitResult
     whose status says whether the solver converged; it never raises for a failed solve.
     """
-    placement = placement_on(device)
-    with jax.default_device(next(iter(placement.device_set))):
+    device = fit_device(device)
+    with jax.default_device(device):
         return _fit(samples, model, loss, preset=preset, solver=solver, max_steps=max_steps, rtol=rtol,
                     atol=atol, seed=seed, weights=weights, cut_angle=cut_angle, n_starts=n_starts,
-                    energy=energy, placement=placement)
+                    energy=energy, device=device)
 
 
-def placement_on(device=None) -> jax.sharding.SingleDeviceSharding:
-    """The sharding that puts a fit's arrays on `device`: a jax.Device, a jax.sharding.Sharding
-    of one device, or None for JAX's default device (the thread's `jax.default_device`)."""
+def fit_device(device=None) -> jax.Device:
+    """The device a fit runs on: `device`, a jax.Device or a jax.sharding.Sharding of one device,
+    or None for JAX's default device (the thread's `jax.default_device`)."""
     if device is None:
         device = jax.config.jax_default_device or jax.devices()[0]
         device = jax.devices(device)[0] if isinstance(device, str) else device
@@ -920,14 +920,15 @@ def placement_on(device=None) -> jax.sharding.SingleDeviceSharding:
         device = next(iter(device.device_set))
     if not isinstance(device, jax.Device):
         raise FitbrdfError(f"device: expected a jax.Device or a jax.sharding.Sharding, got {type(device).__name__}")
-    return jax.sharding.SingleDeviceSharding(device)
+    return device
 
 
 def _fit(samples: Samples, model, loss: str, *, preset, solver, max_steps, rtol, atol, seed, weights, cut_angle,
-         n_starts, energy, placement: jax.sharding.SingleDeviceSharding) -> FitResult:
-    """`fit`, with JAX's default device set to the placement's: the arrays the fit puts
-    (`_problem`) are committed to the placement, and what it computes from them and from
-    Python's numbers runs there."""
+         n_starts, energy, device) -> FitResult:
+    """`fit`, with `device` JAX's default device: the arrays the fit puts (`_problem`) are
+    committed to a jax.sharding.SingleDeviceSharding of it, and what it computes from them and
+    from Python's numbers runs there."""
+    placement = jax.sharding.SingleDeviceSharding(device)
     t0 = time.perf_counter()
     init.import_scale_solver_ahead()
     metric = get_metric(loss)
@@ -962,7 +963,6 @@ def _fit(samples: Samples, model, loss: str, *, preset, solver, max_steps, rtol,
     # first fit of its kind also builds the subset's there, and compiles the later stages'
     # programs beside the scout stage (_compile_ahead); later fits find them compiled, and a
     # fit whose stages' programs are all compiled spent 5-10% more CPU time with the task.
-    device = next(iter(placement.device_set))
     names = [name for name, _ in stage_data]
     kind = (layout, metric.name, tuple((name, stage.n) for name, stage in stage_data), dtype, str(device))
     ahead = solver == "lm" and names[1:] == ["subset", "polish"] and kind not in _COMPILED_AHEAD
